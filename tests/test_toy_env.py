@@ -1,0 +1,236 @@
+"""Tests of the toy tasks: gymnasium conformance, determinism, real aliasing, the experts,
+robustness under random and extreme actions, and the demo file format."""
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import toy_env
+
+TASK_IDS = list(toy_env.TASKS)
+# Mean absolute pixel difference (0..255 scale) under which two frames count as "the same".
+# The expert moves 0.07 table units per step (1.7 px at 48 px), so the closest frames of two
+# intents sit at most half a step apart; measured worst case over 10 seeds: 0.70.
+ALIAS_TOL = 1.0
+
+
+def _images(records):
+    return np.stack([r["obs"]["image"] for r in records]).astype(np.float32)
+
+
+def _min_pixel_distance(a, b):
+    """For each frame in a, the mean-absolute-difference to its closest frame in b."""
+    return np.abs(a[:, None] - b[None]).mean(axis=(2, 3, 4)).min(axis=1)
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_check_env_passes_without_warnings(task_id):
+    env = gym.make(task_id).unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=False)
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_registered_with_step_limit_and_info_keys(task_id):
+    env = gym.make(task_id)
+    assert env.spec.max_episode_steps == toy_env.TASKS[task_id].max_episode_steps
+    obs, info = env.reset(seed=1)
+    for _ in range(3):
+        for key in ("intent", "num_intents", "ambiguous", "phase", "is_success"):
+            assert key in info
+        assert set(obs) == {"image", "proprio"}
+        assert obs["image"].shape == (48, 48, 3) and obs["image"].dtype == np.uint8
+        assert obs["proprio"].shape == (3,)  # x, y, gripper: no velocity, no counter
+        obs, _, _, _, info = env.step(env.action_space.sample())
+
+
+def test_unknown_task_and_bad_arguments_are_clear():
+    with pytest.raises(ValueError, match="unknown task 'Nope'.*accepted"):
+        toy_env.resolve_task("Nope")
+    with pytest.raises(ValueError, match="image_size=8.*accepted"):
+        toy_env.make_env("CookAndReturn", image_size=8)
+    env = toy_env.make_env("CookAndReturn")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"nan.*not finite"):
+        env.step(np.array([np.nan, 0.0, 1.0]))
+    with pytest.raises(ValueError, match=r"inf.*not finite"):
+        env.step(np.array([0.0, np.inf, 1.0]))
+    with pytest.raises(ValueError, match=r"shape \(2,\).*accepted: \(3,\)"):
+        env.step(np.zeros(2))
+
+
+def test_render_returns_a_larger_picture():
+    env = toy_env.make_env("MoveBlockOutAndBack", render_mode="rgb_array", render_size=144)
+    obs, _ = env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (144, 144, 3) and frame.dtype == np.uint8
+    # The same scene as the observation: averaged down 3x, it matches the 48 px frame.
+    small = frame.reshape(48, 3, 48, 3, 3).astype(np.float32).mean(axis=(1, 3))
+    assert np.abs(small - obs["image"]).mean() < 3.0
+    assert frame.std() > 10  # not blank
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_same_seed_same_demos_different_seed_different_layout(task_id):
+    a = toy_env.collect_demos(task_id, 3, seed=5)
+    b = toy_env.collect_demos(task_id, 3, seed=5)
+    c = toy_env.collect_demos(task_id, 3, seed=6)
+    for key in toy_env.DEMO_ARRAYS:
+        assert a[key].tobytes() == b[key].tobytes(), key
+    # Place centres live in geometry[4:12]; another seed gives other layouts.
+    assert not np.allclose(a.geometry[0, 4:], c.geometry[0, 4:])
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_expert_succeeds_on_99_percent_of_200_episodes(task_id):
+    wins = sum(toy_env.run_expert_episode(task_id, s)[1] for s in toy_env.episode_seeds(0, 200))
+    assert wins >= 198
+
+
+@pytest.mark.parametrize("task", ["MoveBlockOutAndBack", "CookAndReturn"])
+def test_back_and_forth_alias_is_real(task):
+    """Within one episode, every frame of the outbound carry has a frame of the return carry
+    that looks the same (and the proprio agrees), although the intents differ."""
+    for seed in range(4):
+        records, _ = toy_env.run_expert_episode(task, seed)
+        amb = [r for r in records if r["info"]["ambiguous"]]
+        out = [r for r in amb if r["info"]["intent"] == 0]
+        back = [r for r in amb if r["info"]["intent"] == 1]
+        assert len(out) >= 10 and len(back) >= 10
+        assert _min_pixel_distance(_images(out), _images(back)).max() <= ALIAS_TOL
+        p_out = np.stack([r["obs"]["proprio"] for r in out])
+        p_back = np.stack([r["obs"]["proprio"] for r in back])
+        gap = np.abs(p_out[:, None] - p_back[None]).max(axis=2).min(axis=1)
+        assert gap.max() <= 0.5 * toy_env.MAX_SPEED + 1e-6
+
+
+@pytest.mark.parametrize("task,n_places", [("MoveBlockToOtherGrid", 2),
+                                           ("MoveBlockToOppositeGrid", 4)])
+def test_crossing_path_alias_is_real(task, n_places):
+    """Same layout, two sources: every carried frame from source k has a same-looking frame
+    from the source on the same line, heading the other way; for four grids, the carries of
+    all four sources meet at the centre in same-looking frames (M = 4)."""
+    for seed in range(3):
+        runs = [toy_env.run_expert_episode(task, seed, options={"start_place": k})[0]
+                for k in range(n_places)]
+        carried = [[r for r in run if r["info"]["ambiguous"]] for run in runs]
+        intents = [{r["info"]["intent"] for r in c} for c in carried]
+        assert all(len(i) == 1 for i in intents) and len(set.union(*intents)) == n_places
+        for k in range(n_places):
+            partner = n_places - 1 - k  # the other end of the same line
+            d = _min_pixel_distance(_images(carried[k]), _images(carried[partner]))
+            assert d.max() <= ALIAS_TOL
+        if n_places == 4:
+            centre = [np.stack([r["obs"]["image"] for r in c if r["info"]["num_intents"] == 4])
+                      .astype(np.float32) for c in carried]
+            assert all(len(c) > 0 for c in centre)
+            for i in range(4):
+                for j in range(4):
+                    if i != j:
+                        assert _min_pixel_distance(centre[i], centre[j]).min() <= ALIAS_TOL
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_outside_windows_nearest_neighbour_has_the_same_intent(task_id):
+    """Outside ambiguity windows the frame tells the intent: a frame's nearest neighbour in
+    pixel space (any other frame of 12 episodes) has the same intent >= 90% of the time.
+    Inside the windows it is much less often so (the alias)."""
+    demos = toy_env.collect_demos(task_id, 12, seed=3)
+    x = demos.images.reshape(len(demos), -1).astype(np.float32)
+    sq = (x * x).sum(1)
+    d = sq[:, None] + sq[None] - 2 * x @ x.T
+    np.fill_diagonal(d, np.inf)
+    nn = d.argmin(1)
+    same = demos.intent[nn] == demos.intent
+    outside = ~demos.ambiguous
+    assert same[outside].mean() >= 0.9
+    if toy_env.TASKS[task_id].family == "back_and_forth":
+        assert same[demos.ambiguous].mean() <= 0.75  # out and back frames are neighbours
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_chunk_intent_reads_the_heading(task_id):
+    records, _ = toy_env.run_expert_episode(task_id, 7)
+    env = toy_env.make_env(task_id).unwrapped
+    env.reset(seed=7)
+    checked = 0
+    for rec in records:
+        if rec["info"]["ambiguous"] and env.chunk_intent(np.stack([rec["action"]] * 8)) != -1:
+            dest = env.intent_destinations()
+            # the expert's chunk heads for the episode's intent ...
+            assert env.chunk_intent(np.stack([rec["action"]] * 8)) == rec["info"]["intent"]
+            # ... and a chunk toward another intent's destination is read as that intent
+            other = (rec["info"]["intent"] + 1) % len(dest)
+            fake = np.tile(np.r_[dest[other], 1.0], (8, 1))
+            if np.hypot(*(np.array(env.agent.position) - dest[other])) > 0.1:
+                assert env.chunk_intent(fake) == other
+            checked += 1
+        env.step(rec["action"])
+    assert checked >= 5
+    assert env.chunk_intent(np.tile(np.r_[np.array(env.agent.position), -1.0], (8, 1))) == -1
+
+
+def test_fuzz_random_and_extreme_actions():
+    """10^5 steps of random, extreme and gripper-toggling actions across all tasks: no error,
+    no NaN, every object stays on the table."""
+    rng = np.random.default_rng(0)
+    steps = 0
+    per_task = 25_000
+    for task_id in TASK_IDS:
+        env = toy_env.make_env(task_id)
+        env.reset(seed=int(rng.integers(1 << 30)))
+        for i in range(per_task):
+            kind = i % 4
+            if kind == 0:
+                a = rng.uniform(-1, 1, 3)
+            elif kind == 1:
+                a = rng.choice([-1e6, -1.0, 1.0, 1e6], size=3)
+            elif kind == 2:
+                a = rng.normal(0, 5, 3)
+            else:
+                u = env.unwrapped
+                a = np.r_[np.array(u.obj.position) + rng.normal(0, 0.05, 2), rng.choice([-1, 1])]
+            obs, _, term, trunc, _ = env.step(a)
+            u = env.unwrapped
+            assert np.isfinite(obs["proprio"]).all()
+            for body in (u.agent, u.obj):
+                assert np.all(np.abs(np.array(body.position)) <= 1.0), body.position
+            steps += 1
+            if term or trunc:
+                env.reset(seed=int(rng.integers(1 << 30)))
+    assert steps == 10**5
+
+
+def test_demo_file_round_trip_and_errors(tmp_path):
+    demos = toy_env.collect_demos("MoveBlockToOtherGrid", 2, seed=0, image_size=32)
+    path = tmp_path / "d.npz"
+    demos.save(path)
+    back = toy_env.Demos.load(path)
+    assert back.task_id == demos.task_id and back.instruction == demos.instruction
+    for key in toy_env.DEMO_ARRAYS:
+        np.testing.assert_array_equal(back[key], demos[key])
+    # collect_demos with a path reuses a matching file
+    again = toy_env.collect_demos("MoveBlockToOtherGrid", 2, seed=0, image_size=32, path=path)
+    assert again.images.tobytes() == demos.images.tobytes()
+
+    fields = {k: getattr(demos, k) for k in toy_env.DEMO_ARRAYS}
+    meta = dict(task_id=demos.task_id, instruction=demos.instruction, image_size=32, seed=0)
+    np.savez(tmp_path / "v0.npz", format_version=0, **meta, **fields)
+    with pytest.raises(ValueError, match="format version 0; accepted: 1"):
+        toy_env.Demos.load(tmp_path / "v0.npz")
+    bad = dict(fields, images=fields["images"][:-1])
+    np.savez(tmp_path / "shape.npz", format_version=1, **meta, **bad)
+    with pytest.raises(ValueError, match="field 'images' has shape"):
+        toy_env.Demos.load(tmp_path / "shape.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="not a readable demo file"):
+        toy_env.Demos.load(tmp_path / "junk.npz")
+
+
+def test_filmstrip_command_writes_a_png(tmp_path):
+    out = tmp_path / "strip.png"
+    toy_env.main(["--task", "MoveBlockToOtherGrid", "--out", str(out), "--size", "48"])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,812 @@
+"""Aliased 2D toy manipulation tasks (a tiny AliasBench) with a gymnasium API.
+
+What lives here
+    * A top-down table simulated with pymunk 7: one agent disc (the "gripper") driven by a
+      speed-limited controller toward the commanded target, one dynamic object, static walls,
+      a fixed control rate (10 Hz) with physics substeps. Grasping is a pymunk ``PivotJoint``
+      between agent and object, created when the gripper closes over the object and removed
+      on release: the object is pulled under the gripper by the joint, never teleported.
+    * A numpy rasteriser (no pygame, no OpenCV) that draws small square RGB uint8 frames.
+    * Four tasks in two of the paper's families (AliasBench, Sec. 3 and Appendix tables):
+        back-and-forth (latent factor: the current phase)
+            MoveBlockOutAndBack   pad A -> pad B, release, pick up again, back to A
+            CookAndReturn         plate -> skillet, leave it DWELL_STEPS steps, back to plate
+        crossing-path (latent factor: the recent source)
+            MoveBlockToOtherGrid     one of two identical grids -> the other one   (M = 2)
+            MoveBlockToOppositeGrid  one of four grids in a 2x2 -> the diagonal one (M = 4)
+    * Scripted experts (``expert_action``), the demo collector (``collect_demos``, ``Demos``),
+      and a command line that draws a filmstrip of one expert episode.
+
+What does not live here: models (intentvla_mini.py), training and evaluation (train_toy.py).
+
+Why the aliasing is real
+    The places between which the object travels look identical, the expert carries the object
+    along the straight line between their centres in both directions, and the object is held
+    centred under the gripper, so a frame in mid-carry is (up to sub-pixel offsets) the same
+    on the way out and on the way back, or coming from either source. The observation holds
+    only the image and ``proprio = [x, y, gripper]``: no velocity, no step counter, no colour
+    that changes with the phase, and one instruction string per task for every intent.
+
+Coordinates and actions
+    The table is the square [-1, 1]^2 (y up). An action is ``[target_x, target_y, grip]`` in
+    [-1, 1]: the first two are a *target position* on the table (not a velocity); each control
+    step the agent moves straight toward it by at most ``MAX_SPEED``. ``grip > 0`` closes the
+    gripper, ``grip <= 0`` opens it. Out-of-range actions are clipped; NaN or infinite actions
+    raise ``ValueError``. Targets are further kept ``AGENT_LIMIT`` inside the walls, so a held
+    object never touches them.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pymunk
+from gymnasium import spaces
+
+# ----------------------------------------------------------------------------- constants
+CONTROL_DT = 0.1  # seconds per control step (10 Hz, as gym-pusht)
+PHYSICS_SUBSTEPS = 5  # pymunk steps per control step
+MAX_SPEED = 0.07  # table units the agent may move per control step
+AGENT_RADIUS = 0.12  # drawn ring radius of the gripper
+AGENT_RING_WIDTH = 0.035  # the ring is hollow, so a held object shows through it
+BLOCK_HALF = 0.08  # half side of the square object
+PLACE_HALF = 0.17  # half side of a pad / grid / plate / skillet
+WALL_RADIUS = 0.03
+AGENT_LIMIT = 1.0 - WALL_RADIUS - BLOCK_HALF - 0.03  # targets are clipped to +-AGENT_LIMIT
+GRASP_RADIUS = 0.06  # closing within this distance of the object's centre grasps it
+AT_TOL = 1e-3  # the expert counts as "at" a point closer than this
+REST_TOL = 0.06  # an object rests on a place if released within this distance of its centre
+REST_SPEED = 0.05  # ... and slower than this (units / s)
+DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
+CENTRE_RADIUS = 0.08  # MoveBlockToOppositeGrid: 4-way alias within this distance of the centre
+DEFAULT_IMAGE_SIZE = 48
+DEMO_FORMAT_VERSION = 1
+NAMESPACE = "IntentVLAMini"
+
+# Colours (RGB). Distinct for a reader: the gripper ring is green when open, purple when
+# closed; places are blue; the object is red. None of them changes with the latent phase.
+TABLE_RGB = np.array([236, 232, 220], np.float32)
+WALL_RGB = np.array([80, 80, 80], np.float32)
+PLACE_RGB = np.array([170, 200, 236], np.float32)
+PLACE_EDGE_RGB = np.array([50, 90, 170], np.float32)
+OBJECT_RGB = np.array([212, 38, 38], np.float32)
+AGENT_OPEN_RGB = np.array([30, 170, 60], np.float32)
+AGENT_CLOSED_RGB = np.array([120, 30, 170], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """Static description of one task."""
+
+    name: str
+    family: str  # "back_and_forth" or "crossing_path"
+    instruction: str  # the same for every intent of the task
+    num_intents: int  # M: the most continuations one frame can alias
+    phases: tuple[str, ...]  # names of info["phase"] values
+    max_episode_steps: int  # about twice the longest expert episode (the paper's rule)
+
+
+TASKS: dict[str, TaskSpec] = {}
+
+
+def _register_spec(spec: TaskSpec) -> None:
+    TASKS[f"{NAMESPACE}/{spec.name}-v0"] = spec
+
+
+_register_spec(TaskSpec(
+    "MoveBlockOutAndBack", "back_and_forth",
+    "move the block to the other pad and then bring it back", 2,
+    ("reach", "carry_out", "at_far_pad", "carry_back"), 140))
+_register_spec(TaskSpec(
+    "CookAndReturn", "back_and_forth",
+    "cook the item on the other pad and then bring it back", 2,
+    ("reach", "carry_to_skillet", "on_skillet", "carry_to_plate"), 160))
+_register_spec(TaskSpec(
+    "MoveBlockToOtherGrid", "crossing_path",
+    "move the block to the other grid", 2, ("reach", "carry"), 100))
+_register_spec(TaskSpec(
+    "MoveBlockToOppositeGrid", "crossing_path",
+    "move the block to the opposite grid", 4, ("reach", "carry"), 100))
+
+FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
+
+
+def resolve_task(task: str) -> str:
+    """Return the full env id for ``task`` (a full id or a bare name such as ``CookAndReturn``)."""
+    if task in TASKS:
+        return task
+    for env_id, spec in TASKS.items():
+        if spec.name == task:
+            return env_id
+    raise ValueError(f"unknown task {task!r}; accepted: {sorted(TASKS)} (or their bare names)")
+
+
+# ----------------------------------------------------------------------------- rasteriser
+_GRID_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pixel_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Table coordinates (x, y) of every pixel centre of a ``size`` x ``size`` image."""
+    if size not in _GRID_CACHE:
+        c = (np.arange(size, dtype=np.float32) + 0.5) * (2.0 / size) - 1.0
+        _GRID_CACHE[size] = (c[None, :], -c[:, None])  # x grows right, y grows up
+    return _GRID_CACHE[size]
+
+
+def _bbox(size: int, cx: float, cy: float, half: float) -> tuple[slice, slice]:
+    """Rows and columns of the pixels within ``half`` (plus a pixel) of (cx, cy)."""
+    s = size / 2.0
+    c0 = max(int(math.floor((cx - half + 1.0) * s)) - 1, 0)
+    c1 = min(int(math.ceil((cx + half + 1.0) * s)) + 1, size)
+    r0 = max(int(math.floor((1.0 - cy - half) * s)) - 1, 0)
+    r1 = min(int(math.ceil((1.0 - cy + half) * s)) + 1, size)
+    return slice(r0, max(r0, r1)), slice(c0, max(c0, c1))
+
+
+def _paint(img: np.ndarray, rows: slice, cols: slice, alpha: np.ndarray, rgb: np.ndarray) -> None:
+    """Alpha-blend ``rgb`` into ``img[rows, cols]`` with per-pixel coverage ``alpha``."""
+    patch = img[rows, cols]
+    patch += alpha[..., None] * (rgb - patch)
+
+
+def _coverage(signed_inside: np.ndarray, size: int) -> np.ndarray:
+    """Anti-aliased coverage from a signed distance (table units, > 0 inside)."""
+    return np.clip(0.5 + signed_inside * (size / 2.0), 0.0, 1.0)
+
+
+def draw_square(img: np.ndarray, cx: float, cy: float, half: float, rgb: np.ndarray) -> None:
+    size = img.shape[0]
+    rows, cols = _bbox(size, cx, cy, half)
+    gx, gy = _pixel_grid(size)
+    d = half - np.maximum(np.abs(gx[:, cols] - cx), np.abs(gy[rows, :] - cy))
+    _paint(img, rows, cols, _coverage(d, size), rgb)
+
+
+def draw_ring(img: np.ndarray, cx: float, cy: float, r_out: float, width: float,
+              rgb: np.ndarray) -> None:
+    size = img.shape[0]
+    rows, cols = _bbox(size, cx, cy, r_out)
+    gx, gy = _pixel_grid(size)
+    dist = np.sqrt((gx[:, cols] - cx) ** 2 + (gy[rows, :] - cy) ** 2)
+    alpha = _coverage(r_out - dist, size) * _coverage(dist - (r_out - width), size)
+    _paint(img, rows, cols, alpha, rgb)
+
+
+def draw_place(img: np.ndarray, cx: float, cy: float, style: str) -> None:
+    """A pad (plain) or a grid (3 x 3 cells); every place of one task is drawn the same."""
+    draw_square(img, cx, cy, PLACE_HALF, PLACE_EDGE_RGB)
+    if style == "grid":  # 3 x 3 light cells on the dark edge colour
+        cell = 2 * (PLACE_HALF - 0.02) / 3
+        for i in (-1, 0, 1):
+            for j in (-1, 0, 1):
+                draw_square(img, cx + i * cell, cy + j * cell, cell / 2 - 0.012, PLACE_RGB)
+    else:
+        draw_square(img, cx, cy, PLACE_HALF - 0.03, PLACE_RGB)
+
+
+def draw_background(size: int, places: np.ndarray, style: str) -> np.ndarray:
+    """The static part of a frame (table, walls, places) as float32 (size, size, 3)."""
+    img = np.empty((size, size, 3), np.float32)
+    img[:] = WALL_RGB
+    draw_square(img, 0.0, 0.0, 1.0 - WALL_RADIUS, TABLE_RGB)
+    for px, py in places:
+        draw_place(img, float(px), float(py), style)
+    return img
+
+
+# ----------------------------------------------------------------------------- environment
+class AliasedTableEnv(gym.Env):
+    """Base class of the toy tasks: physics, rendering, grasping and the info dict.
+
+    A subclass sets ``spec_name`` and implements ``_sample_layout`` (places, start place),
+    ``_update_progress`` (task flags after each step), ``_destination`` (where the object must
+    go next, given the episode's latent state), ``intent_destinations`` (the place each intent
+    id heads for) and ``_alias_count``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_DT))}
+    spec_name: str = ""
+    place_style = "pad"
+
+    def __init__(self, render_mode: str | None = None, image_size: int = DEFAULT_IMAGE_SIZE,
+                 render_size: int = 256):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}; accepted: None or 'rgb_array'")
+        for name, value in (("image_size", image_size), ("render_size", render_size)):
+            if not isinstance(value, (int, np.integer)) or not 16 <= value <= 1024:
+                raise ValueError(f"{name}={value!r}; accepted: an int in [16, 1024]")
+        self.task = TASKS[f"{NAMESPACE}/{self.spec_name}-v0"]
+        self.render_mode = render_mode
+        self.image_size = int(image_size)
+        self.render_size = int(render_size)
+        s = self.image_size
+        self.observation_space = spaces.Dict({
+            "image": spaces.Box(0, 255, (s, s, 3), np.uint8),
+            "proprio": spaces.Box(np.array([-1, -1, 0], np.float32),
+                                  np.array([1, 1, 1], np.float32), dtype=np.float32),
+        })
+        self.action_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+        self._space: pymunk.Space | None = None
+        self._backgrounds: dict[int, np.ndarray] = {}
+
+    # --- episode set-up -------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode. ``options={"start_place": k}`` fixes where the object starts
+        (the layout still comes from ``seed``), which lets tests put two intents into one
+        layout."""
+        super().reset(seed=seed)
+        rng = self.np_random
+        self.places, start = self._sample_layout(rng)
+        if options and "start_place" in options:
+            k = int(options["start_place"])
+            if not 0 <= k < len(self.places):
+                raise ValueError(f"start_place={k}; accepted: 0..{len(self.places) - 1}")
+            start = k
+        self.start_place = start
+        agent_xy = rng.uniform(-AGENT_LIMIT, AGENT_LIMIT, size=2)
+        self._build_space(agent_xy, self.places[start])
+        self.gripper_closed = False
+        self.elapsed = 0
+        self.rested_on = np.zeros(len(self.places), dtype=np.int64)  # consecutive rest steps
+        self._backgrounds = {}
+        self._init_progress()
+        return self._observation(), self._info()
+
+    def _build_space(self, agent_xy: np.ndarray, object_xy: np.ndarray) -> None:
+        space = pymunk.Space()
+        space.damping = 0.02  # top-down table: a released object loses 98% of its speed per s
+        walls = [((-1, -1), (1, -1)), ((1, -1), (1, 1)), ((1, 1), (-1, 1)), ((-1, 1), (-1, -1))]
+        for a, b in walls:
+            seg = pymunk.Segment(space.static_body, a, b, WALL_RADIUS)
+            seg.friction = 0.5
+            space.add(seg)
+        # The gripper hovers above the table: a kinematic body with no collision shape, so it
+        # never pushes objects; it moves them only through the grasp joint.
+        self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        self.agent.position = tuple(map(float, agent_xy))
+        # The object: mass 1 and an infinite moment, so it slides but never spins (its drawn
+        # square would otherwise reveal how it was carried).
+        self.obj = pymunk.Body(1.0, float("inf"))
+        self.obj.position = tuple(map(float, object_xy))
+        box = pymunk.Poly.create_box(self.obj, (2 * BLOCK_HALF, 2 * BLOCK_HALF))
+        box.friction = 0.5
+        space.add(self.agent, self.obj, box)
+        self._space = space
+        self.joint: pymunk.PivotJoint | None = None
+
+    # --- stepping -------------------------------------------------------------------------
+    def step(self, action):
+        if self._space is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape != (3,):
+            raise ValueError(f"action has shape {action.shape}; accepted: (3,) = "
+                             "[target_x, target_y, grip]")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action {action.tolist()} is not finite; accepted: finite values "
+                             "in [-1, 1] (larger ones are clipped)")
+        action = np.clip(action, -1.0, 1.0)
+        target = np.clip(action[:2], -AGENT_LIMIT, AGENT_LIMIT)
+        self._set_gripper(action[2] > 0)
+        # Controller: straight toward the target, at most MAX_SPEED per control step.
+        pos = np.array(self.agent.position)
+        delta = target - pos
+        dist = float(np.hypot(*delta))
+        if dist > MAX_SPEED:
+            delta *= MAX_SPEED / dist
+        self.agent.velocity = tuple(delta / CONTROL_DT)
+        h = CONTROL_DT / PHYSICS_SUBSTEPS
+        for _ in range(PHYSICS_SUBSTEPS):
+            self._space.step(h)
+        # The gripper stops at the end of each control step, and so does what it holds
+        # (otherwise a released object would slide on with the carrying speed).
+        self.agent.velocity = (0.0, 0.0)
+        self.agent.position = tuple(pos + delta)  # remove float drift of the integration
+        if self.holding:
+            self.obj.velocity = (0.0, 0.0)
+        self.elapsed += 1
+        self._update_rest()
+        self._update_progress()
+        success = self._is_success()
+        return self._observation(), float(success), bool(success), False, self._info()
+
+    def _set_gripper(self, close: bool) -> None:
+        if close and not self.gripper_closed:
+            d = (self.obj.position - self.agent.position).length
+            if d <= GRASP_RADIUS:
+                # Anchors at both centres: the joint pulls the object under the gripper.
+                self.joint = pymunk.PivotJoint(self.agent, self.obj, (0, 0), (0, 0))
+                self.joint.max_force = 500.0
+                self.joint.error_bias = 0.1 ** 60  # fix 90% of the offset in 1/60 s
+                self._space.add(self.joint)
+        elif not close and self.joint is not None:
+            self._space.remove(self.joint)
+            self.joint = None
+        self.gripper_closed = bool(close)
+
+    @property
+    def holding(self) -> bool:
+        return self.joint is not None
+
+    def _update_rest(self) -> None:
+        """Count, for every place, the consecutive steps the released object rests on it."""
+        obj = np.array(self.obj.position)
+        resting = (not self.holding) and self.obj.velocity.length < REST_SPEED
+        for k, p in enumerate(self.places):
+            if resting and np.hypot(*(obj - p)) <= REST_TOL:
+                self.rested_on[k] += 1
+            else:
+                self.rested_on[k] = 0
+
+    # --- task hooks (overridden) ----------------------------------------------------------
+    def _sample_layout(self, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+        raise NotImplementedError
+
+    def _init_progress(self) -> None:
+        pass
+
+    def _update_progress(self) -> None:
+        pass
+
+    def _is_success(self) -> bool:
+        raise NotImplementedError
+
+    def current_intent(self) -> int:
+        raise NotImplementedError
+
+    def intent_destinations(self) -> np.ndarray:
+        """(num intents, 2): the place each intent id carries the object to."""
+        raise NotImplementedError
+
+    def _phase(self) -> int:
+        raise NotImplementedError
+
+    def _alias_count(self) -> int:
+        """How many continuations the current frame alone leaves plausible."""
+        return self.task.num_intents if self.holding else 1
+
+    # --- observation and info -------------------------------------------------------------
+    def _frame(self, size: int) -> np.ndarray:
+        if size not in self._backgrounds:
+            self._backgrounds[size] = draw_background(size, self.places, self.place_style)
+        img = self._backgrounds[size].copy()
+        ox, oy = self.obj.position
+        draw_square(img, ox, oy, BLOCK_HALF, OBJECT_RGB)
+        ax, ay = self.agent.position
+        rgb = AGENT_CLOSED_RGB if self.gripper_closed else AGENT_OPEN_RGB
+        draw_ring(img, ax, ay, AGENT_RADIUS, AGENT_RING_WIDTH, rgb)
+        return np.round(img).astype(np.uint8)
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        ax, ay = self.agent.position
+        proprio = np.array([ax, ay, float(self.gripper_closed)], np.float32)
+        return {"image": self._frame(self.image_size), "proprio": proprio}
+
+    def _info(self) -> dict[str, Any]:
+        m = self._alias_count()
+        return {
+            "intent": int(self.current_intent()),
+            "num_intents": int(m),
+            "ambiguous": bool(m > 1),
+            "phase": int(self._phase()),
+            "is_success": bool(self._is_success()),
+        }
+
+    def geometry(self) -> np.ndarray:
+        """(12,) float32, a function of the frame alone, for geometry pretraining: agent xy,
+        object xy, then up to four place centres sorted by (x, y), zero-padded. Sorting
+        makes it independent of which place the episode started from."""
+        out = np.zeros(12, np.float32)
+        out[0:2] = self.agent.position
+        out[2:4] = self.obj.position
+        order = np.lexsort((self.places[:, 1], self.places[:, 0]))
+        flat = self.places[order].reshape(-1)
+        out[4:4 + flat.size] = flat
+        return out
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self._frame(self.render_size)
+
+    # --- analysis -------------------------------------------------------------------------
+    def chunk_intent(self, actions) -> int:
+        """Which intent id a proposed chunk of actions (H, 3) heads for, judged from the true
+        state now: the intent whose destination the chunk's last target gets closest to,
+        relative to where the agent is. Returns -1 if the chunk moves less than 0.02 toward
+        any destination (for example a chunk that only releases or waits)."""
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[1] != 3:
+            raise ValueError(f"actions have shape {actions.shape}; accepted: (H, 3)")
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("actions contain NaN or inf; accepted: finite values")
+        final = np.clip(actions[-1, :2], -AGENT_LIMIT, AGENT_LIMIT)
+        agent = np.array(self.agent.position)
+        dests = self.intent_destinations()
+        progress = np.hypot(*(agent - dests).T) - np.hypot(*(final - dests).T)
+        best = int(np.argmax(progress))
+        return best if progress[best] > 0.02 else -1
+
+
+class _BackAndForthEnv(AliasedTableEnv):
+    """Carry the object from place 0 (A) to place 1 (B), release it there, bring it back.
+
+    intent 0 = outbound (toward B), 1 = return (toward A). The intent switches once the object
+    has rested on B (for CookAndReturn: for ``dwell`` consecutive steps)."""
+
+    dwell = 1
+
+    def _sample_layout(self, rng):
+        while True:
+            p = rng.uniform(-0.65, 0.65, size=(2, 2))
+            if 1.0 <= np.hypot(*(p[0] - p[1])) <= 1.4:
+                return p, 0
+
+    def _init_progress(self):
+        self.done_far = False  # the object has rested on B long enough
+
+    def _update_progress(self):
+        if self.rested_on[1] >= self.dwell:
+            self.done_far = True
+
+    def current_intent(self):
+        return int(self.done_far)
+
+    def intent_destinations(self):
+        return self.places[[1, 0]]
+
+    def _is_success(self):
+        return bool(self.done_far and self.rested_on[0] > 0)
+
+    def _phase(self):
+        if self.holding:
+            return 3 if self.done_far else 1
+        return 2 if (self.done_far or self.rested_on[1] > 0) else 0
+
+
+class MoveBlockOutAndBackEnv(_BackAndForthEnv):
+    spec_name = "MoveBlockOutAndBack"
+
+
+class CookAndReturnEnv(_BackAndForthEnv):
+    """Plate (place 0) -> skillet (place 1), left there ``DWELL_STEPS`` steps, back to the plate.
+
+    The dwell adds identical static frames: how long the item has cooked is visible only to a
+    history window that reaches back to its release."""
+
+    spec_name = "CookAndReturn"
+    dwell = DWELL_STEPS
+
+
+class MoveBlockToOtherGridEnv(AliasedTableEnv):
+    """The block starts on one of two identical grids and must go to the other.
+
+    intent = index of the destination grid (0 = the left one)."""
+
+    spec_name = "MoveBlockToOtherGrid"
+    place_style = "grid"
+
+    def _sample_layout(self, rng):
+        while True:
+            p = rng.uniform(-0.65, 0.65, size=(2, 2))
+            if 1.0 <= np.hypot(*(p[0] - p[1])) <= 1.4:
+                # Left grid first, so that intent ids mean the same across layouts.
+                return p[np.argsort(p[:, 0])], int(rng.integers(2))
+
+    def destination_place(self) -> int:
+        return 1 - self.start_place
+
+    def current_intent(self):
+        return self.destination_place()
+
+    def intent_destinations(self):
+        return self.places
+
+    def _is_success(self):
+        return bool(self.rested_on[self.destination_place()] > 0)
+
+    def _phase(self):
+        return int(self.holding)
+
+
+class MoveBlockToOppositeGridEnv(MoveBlockToOtherGridEnv):
+    """The block starts on one of four grids in a 2 x 2 layout and must go to the diagonally
+    opposite one. All carries cross the centre, where the alias is 4-way.
+
+    Places are indexed 2 * row + column, so the opposite of k is 3 - k."""
+
+    spec_name = "MoveBlockToOppositeGrid"
+
+    def _sample_layout(self, rng):
+        centre = rng.uniform(-0.1, 0.1, size=2)
+        half = rng.uniform(0.45, 0.55)
+        p = np.array([[-half, half], [half, half], [-half, -half], [half, -half]]) + centre
+        self.centre = centre
+        return p, int(rng.integers(4))
+
+    def destination_place(self):
+        return 3 - self.start_place
+
+    def _alias_count(self):
+        if not self.holding:
+            return 1
+        near_centre = np.hypot(*(np.array(self.agent.position) - self.centre)) <= CENTRE_RADIUS
+        return 4 if near_centre else 2
+
+
+ENV_CLASSES = {cls.spec_name: cls for cls in (MoveBlockOutAndBackEnv, CookAndReturnEnv,
+                                              MoveBlockToOtherGridEnv, MoveBlockToOppositeGridEnv)}
+for _env_id, _spec in TASKS.items():
+    if _env_id not in gym.registry:
+        gym.register(id=_env_id, entry_point=f"{__name__}:{ENV_CLASSES[_spec.name].__name__}",
+                     max_episode_steps=_spec.max_episode_steps)
+
+
+def make_env(task: str, **kwargs) -> gym.Env:
+    """``gymnasium.make`` for a task given by full id or bare name."""
+    return gym.make(resolve_task(task), **kwargs)
+
+
+# ----------------------------------------------------------------------------- expert
+def expert_action(env: gym.Env) -> np.ndarray:
+    """The scripted expert's action for the env's true state (memoryless).
+
+    It reaches the object, closes over it, carries it straight to the destination of the
+    episode's current intent, opens, waits while CookAndReturn's item cooks, and repeats for
+    the return leg. Episodes differ by layout and start, so demos are multimodal across
+    episodes, yet each episode commits to one continuation."""
+    e: AliasedTableEnv = env.unwrapped
+    agent = np.array(e.agent.position)
+    obj = np.array(e.obj.position)
+    if e.holding:
+        dest = e.intent_destinations()[e.current_intent()]
+        if np.hypot(*(agent - dest)) < AT_TOL:
+            return np.array([dest[0], dest[1], -1.0], np.float32)  # arrived: release
+        return np.array([dest[0], dest[1], 1.0], np.float32)
+    waiting = isinstance(e, _BackAndForthEnv) and not e.done_far and e.rested_on[1] > 0
+    if waiting or np.hypot(*(agent - obj)) >= AT_TOL:
+        return np.array([obj[0], obj[1], -1.0], np.float32)  # reach (or wait while it cooks)
+    return np.array([obj[0], obj[1], 1.0], np.float32)  # over the object: grasp
+
+
+# ----------------------------------------------------------------------------- demos
+DEMO_ARRAYS = {  # name -> (dtype, trailing shape given image size s)
+    "images": (np.uint8, lambda s: (s, s, 3)),
+    "proprio": (np.float32, lambda s: (3,)),
+    "actions": (np.float32, lambda s: (3,)),
+    "episode": (np.int32, lambda s: ()),
+    "step": (np.int32, lambda s: ()),
+    "intent": (np.int8, lambda s: ()),
+    "ambiguous": (np.bool_, lambda s: ()),
+    "num_intents": (np.int8, lambda s: ()),
+    "phase": (np.int8, lambda s: ()),
+    "geometry": (np.float32, lambda s: (12,)),
+}
+
+
+@dataclasses.dataclass
+class Demos:
+    """Expert demonstrations of one task, one row per (episode, step): the observation before
+    the step and the expert's action. Array fields are listed in ``DEMO_ARRAYS``; ``demos[k]``
+    and ``demos.k`` both work."""
+
+    task_id: str
+    instruction: str
+    image_size: int
+    seed: int
+    images: np.ndarray
+    proprio: np.ndarray
+    actions: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    intent: np.ndarray
+    ambiguous: np.ndarray
+    num_intents: np.ndarray
+    phase: np.ndarray
+    geometry: np.ndarray
+
+    def __getitem__(self, key: str):
+        return getattr(self, key)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.episode.max()) + 1 if len(self) else 0
+
+    def save(self, path) -> None:
+        """Write a compressed ``.npz`` (atomically: temporary file, then rename)."""
+        import os
+        import tempfile
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=folder)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(
+                    f, format_version=np.int64(DEMO_FORMAT_VERSION),
+                    task_id=np.str_(self.task_id), instruction=np.str_(self.instruction),
+                    image_size=np.int64(self.image_size), seed=np.int64(self.seed),
+                    **{k: getattr(self, k) for k in DEMO_ARRAYS})
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path) -> "Demos":
+        """Read a file written by ``save``; a file of another format version, with missing
+        fields or with inconsistent shapes raises ``ValueError``. No pickled objects."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError) as err:
+            raise ValueError(f"{path}: not a readable demo file ({err})") from err
+        version = int(data.get("format_version", -1))
+        if version != DEMO_FORMAT_VERSION:
+            raise ValueError(f"{path}: demo format version {version}; accepted: "
+                             f"{DEMO_FORMAT_VERSION} (collect the demos again)")
+        missing = [k for k in ("task_id", "instruction", "image_size", "seed", *DEMO_ARRAYS)
+                   if k not in data]
+        if missing:
+            raise ValueError(f"{path}: missing fields {missing}")
+        s = int(data["image_size"])
+        n = len(data["actions"])
+        for k, (dtype, shape) in DEMO_ARRAYS.items():
+            want = (n, *shape(s))
+            if data[k].shape != want or data[k].dtype != dtype:
+                raise ValueError(f"{path}: field {k!r} has shape {data[k].shape} and dtype "
+                                 f"{data[k].dtype}; expected {want} and {np.dtype(dtype)}")
+        return cls(task_id=str(data["task_id"]), instruction=str(data["instruction"]),
+                   image_size=s, seed=int(data["seed"]), **{k: data[k] for k in DEMO_ARRAYS})
+
+
+def episode_seeds(seed: int, n: int, split: str = "train") -> list[int]:
+    """Reset seeds of ``n`` episodes; the "train" (demos) and "eval" ranges never overlap."""
+    if split not in ("train", "eval"):
+        raise ValueError(f"split={split!r}; accepted: 'train' or 'eval'")
+    if not 0 <= n < 10**6:
+        raise ValueError(f"n={n}; accepted: 0 <= n < 1000000")
+    base = (0 if split == "train" else 10**9) + int(seed) * 10**6
+    return [base + i for i in range(n)]
+
+
+def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZE,
+                       render_size: int | None = None, options: dict | None = None):
+    """Roll out the expert once. Returns (list of per-step records, success). Each record
+    holds the observation before the step, the action, the info before the step, the
+    geometry vector and, if ``render_size`` is given, a larger rendered frame."""
+    kwargs = {"image_size": image_size}
+    if render_size:
+        kwargs.update(render_mode="rgb_array", render_size=render_size)
+    env = make_env(task, **kwargs)
+    obs, info = env.reset(seed=seed, options=options)
+    records, success = [], False
+    while True:
+        action = expert_action(env)
+        rec = {"obs": obs, "action": action, "info": info, "geometry": env.unwrapped.geometry()}
+        if render_size:
+            rec["frame"] = env.render()
+        records.append(rec)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            success = bool(info["is_success"])
+            break
+    env.close()
+    return records, success
+
+
+def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
+                  image_size: int = DEFAULT_IMAGE_SIZE, path=None) -> Demos:
+    """Roll out the expert on ``n_episodes`` seeded episodes (seeds from ``episode_seeds``).
+
+    If ``path`` is given and holds demos made with the same arguments, they are loaded
+    instead; otherwise the new demos are saved there. Failed expert episodes are skipped."""
+    import os
+    task_id = resolve_task(task_id)
+    if not 1 <= n_episodes < 10**6:
+        raise ValueError(f"n_episodes={n_episodes}; accepted: 1 <= n_episodes < 1000000")
+    if path is not None and os.path.exists(path):
+        demos = Demos.load(path)
+        if (demos.task_id, demos.image_size, demos.seed, demos.n_episodes) == \
+                (task_id, image_size, seed, n_episodes):
+            return demos
+    cols: dict[str, list] = {k: [] for k in DEMO_ARRAYS}
+    kept = 0
+    for ep_seed in episode_seeds(seed, n_episodes):
+        records, success = run_expert_episode(task_id, ep_seed, image_size)
+        if not success:
+            continue
+        for t, rec in enumerate(records):
+            cols["images"].append(rec["obs"]["image"])
+            cols["proprio"].append(rec["obs"]["proprio"])
+            cols["actions"].append(rec["action"])
+            cols["episode"].append(kept)
+            cols["step"].append(t)
+            for k in ("intent", "ambiguous", "num_intents", "phase"):
+                cols[k].append(rec["info"][k])
+            cols["geometry"].append(rec["geometry"])
+        kept += 1
+    arrays = {k: np.asarray(v, dtype=DEMO_ARRAYS[k][0]) for k, v in cols.items()}
+    demos = Demos(task_id=task_id, instruction=TASKS[task_id].instruction,
+                  image_size=image_size, seed=seed, **arrays)
+    if path is not None:
+        demos.save(path)
+    return demos
+
+
+# ----------------------------------------------------------------------------- filmstrip
+def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
+                   size: int = 128, max_frames: int = 16) -> None:
+    """One row per task: every ``every``-th frame of an expert episode, titled with the step
+    and the latent intent; frames inside an ambiguity window get a red border."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for task in tasks:
+        records, _ = run_expert_episode(task, seed, render_size=size)
+        idx = list(range(0, len(records), every))[:max_frames]
+        if idx[-1] != len(records) - 1 and len(idx) < max_frames:
+            idx.append(len(records) - 1)
+        rows.append((resolve_task(task), records, idx))
+    ncols = max(len(r[2]) for r in rows)
+    fig, axes = plt.subplots(len(rows), ncols, figsize=(1.25 * ncols, 1.55 * len(rows)),
+                             squeeze=False)
+    for r, (env_id, records, idx) in enumerate(rows):
+        for c in range(ncols):
+            ax = axes[r][c]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c >= len(idx):
+                ax.axis("off")
+                continue
+            rec = records[idx[c]]
+            ax.imshow(rec["frame"])
+            amb = rec["info"]["ambiguous"]
+            for spine in ax.spines.values():
+                spine.set_edgecolor("red" if amb else "0.7")
+                spine.set_linewidth(3 if amb else 0.5)
+            m = rec["info"]["num_intents"]
+            ax.set_title(f"t={idx[c]} z={rec['info']['intent']}" + (f" M={m}" if amb else ""),
+                         fontsize=6, color="red" if amb else "black")
+        axes[r][0].set_ylabel(TASKS[env_id].name, fontsize=6)
+    fig.suptitle("Expert episodes (seed %d). Red border: ambiguity window (the frame alone "
+                 "leaves M continuations plausible); z: latent intent" % seed, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=150)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(
+        description="Draw a filmstrip of one expert episode per task, with the ambiguity "
+                    "windows marked (red borders).")
+    parser.add_argument("--task", default="all",
+                        help="a task id or bare name, a family (%s), or 'all' (default)"
+                             % ", ".join(FAMILIES))
+    parser.add_argument("--out", default="strip.png", help="PNG file to write")
+    parser.add_argument("--seed", type=int, default=0, help="reset seed of the episode")
+    parser.add_argument("--every", type=int, default=4, help="draw every N-th step")
+    parser.add_argument("--size", type=int, default=128, help="pixels per frame in the strip")
+    args = parser.parse_args(argv)
+    if args.task == "all":
+        tasks = list(TASKS)
+    elif args.task in FAMILIES:
+        tasks = [k for k, s in TASKS.items() if s.family == args.task]
+    else:
+        tasks = [resolve_task(args.task)]
+    draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
