@@ -432,6 +432,21 @@ class AliasedTableEnv(gym.Env):
         return best if progress[best] > 0.02 else -1
 
 
+def _two_places(rng: np.random.Generator) -> np.ndarray:
+    """Two place centres 1.0 to 1.4 apart, inside [-0.65, 0.65]^2.
+
+    The distance is a whole number of expert steps (MAX_SPEED), so the positions visited on
+    the way from one place to the other coincide with those on the way back: frames of the two
+    directions are identical, not merely close (no sub-pixel offset can tell them apart)."""
+    while True:
+        a = rng.uniform(-0.65, 0.65, size=2)
+        angle = rng.uniform(0.0, 2 * math.pi)
+        dist = round(rng.uniform(1.0, 1.4) / MAX_SPEED) * MAX_SPEED
+        b = a + dist * np.array([math.cos(angle), math.sin(angle)])
+        if np.all(np.abs(b) <= 0.65):
+            return np.stack([a, b])
+
+
 class _BackAndForthEnv(AliasedTableEnv):
     """Carry the object from place 0 (A) to place 1 (B), release it there, bring it back.
 
@@ -441,10 +456,7 @@ class _BackAndForthEnv(AliasedTableEnv):
     dwell = 1
 
     def _sample_layout(self, rng):
-        while True:
-            p = rng.uniform(-0.65, 0.65, size=(2, 2))
-            if 1.0 <= np.hypot(*(p[0] - p[1])) <= 1.4:
-                return p, 0
+        return _two_places(rng), 0
 
     def _init_progress(self):
         self.done_far = False  # the object has rested on B long enough
@@ -491,11 +503,9 @@ class MoveBlockToOtherGridEnv(AliasedTableEnv):
     place_style = "grid"
 
     def _sample_layout(self, rng):
-        while True:
-            p = rng.uniform(-0.65, 0.65, size=(2, 2))
-            if 1.0 <= np.hypot(*(p[0] - p[1])) <= 1.4:
-                # Left grid first, so that intent ids mean the same across layouts.
-                return p[np.argsort(p[:, 0])], int(rng.integers(2))
+        p = _two_places(rng)
+        # Left grid first, so that intent ids mean the same across layouts.
+        return p[np.argsort(p[:, 0])], int(rng.integers(2))
 
     def destination_place(self) -> int:
         return 1 - self.start_place
@@ -523,7 +533,9 @@ class MoveBlockToOppositeGridEnv(MoveBlockToOtherGridEnv):
 
     def _sample_layout(self, rng):
         centre = rng.uniform(-0.1, 0.1, size=2)
-        half = rng.uniform(0.45, 0.55)
+        # Half a diagonal (sqrt(2) * half) is a whole number of expert steps, so every carry
+        # passes exactly through the centre and the four carries meet in identical frames.
+        half = int(rng.integers(9, 12)) * MAX_SPEED / math.sqrt(2)
         p = np.array([[-half, half], [half, half], [-half, -half], [half, -half]]) + centre
         self.centre = centre
         return p, int(rng.integers(4))

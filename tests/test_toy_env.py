@@ -10,9 +10,9 @@ from gymnasium.utils.env_checker import check_env
 import toy_env
 
 TASK_IDS = list(toy_env.TASKS)
-# Mean absolute pixel difference (0..255 scale) under which two frames count as "the same".
-# The expert moves 0.07 table units per step (1.7 px at 48 px), so the closest frames of two
-# intents sit at most half a step apart; measured worst case over 10 seeds: 0.70.
+# Two frames count as "the same" if no pixel channel differs by more than this (0..255).
+# Layouts are built so that carries in both directions visit the same positions, so aliased
+# frames differ only by float rounding: measured worst case over 10 seeds, 1.
 ALIAS_TOL = 1.0
 
 
@@ -21,8 +21,8 @@ def _images(records):
 
 
 def _min_pixel_distance(a, b):
-    """For each frame in a, the mean-absolute-difference to its closest frame in b."""
-    return np.abs(a[:, None] - b[None]).mean(axis=(2, 3, 4)).min(axis=1)
+    """For each frame in a, the largest pixel difference to its closest frame in b."""
+    return np.abs(a[:, None] - b[None]).max(axis=(2, 3, 4)).min(axis=1)
 
 
 @pytest.mark.parametrize("task_id", TASK_IDS)
@@ -104,7 +104,7 @@ def test_back_and_forth_alias_is_real(task):
         p_out = np.stack([r["obs"]["proprio"] for r in out])
         p_back = np.stack([r["obs"]["proprio"] for r in back])
         gap = np.abs(p_out[:, None] - p_back[None]).max(axis=2).min(axis=1)
-        assert gap.max() <= 0.5 * toy_env.MAX_SPEED + 1e-6
+        assert gap.max() <= 1e-5
 
 
 @pytest.mark.parametrize("task,n_places", [("MoveBlockToOtherGrid", 2),
