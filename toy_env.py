@@ -59,12 +59,11 @@ WALL_RADIUS = 0.03
 AGENT_LIMIT = 1.0 - WALL_RADIUS - BLOCK_HALF - 0.03  # targets are clipped to +-AGENT_LIMIT
 GRASP_RADIUS = 0.06  # closing within this distance of the object's centre grasps it
 AT_TOL = 1e-3  # the expert counts as "at" a point closer than this
-REST_TOL = 0.06  # an object rests on a place if released within this distance of its centre
-REST_SPEED = 0.05  # ... and slower than this (units / s)
+REST_TOL = 0.09  # a released object rests on a place if it lies wholly inside it (Chebyshev)
 DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
-CENTRE_RADIUS = 0.08  # MoveBlockToOppositeGrid: 4-way alias within this distance of the centre
+CENTRE_RADIUS = 0.4 * MAX_SPEED  # OppositeGrid: 4-way alias here (carries hit the centre exactly)
 DEFAULT_IMAGE_SIZE = 48
-DEMO_FORMAT_VERSION = 1
+DEMO_FORMAT_VERSION = 2
 NAMESPACE = "IntentVLAMini"
 
 # Colours (RGB). Distinct for a reader: the gripper ring is green when open, purple when
@@ -87,10 +86,16 @@ class TaskSpec:
     instruction: str  # the same for every intent of the task
     num_intents: int  # M: the most continuations one frame can alias
     phases: tuple[str, ...]  # names of info["phase"] values
-    max_episode_steps: int  # about twice the longest expert episode (the paper's rule)
+    max_episode_steps: int  # 1.5 x the longest of 200 expert episodes (see STEP_LIMIT_NOTE)
 
 
 TASKS: dict[str, TaskSpec] = {}
+STEP_LIMIT_NOTE = """The paper sets each step limit to twice the training horizon. Here an
+uncommitted policy (one that, while carrying, re-draws its destination uniformly among the
+plausible ones every 4 steps and otherwise acts like the expert) then still finishes by
+random walk in 13-58% of episodes; with 1.5 x the longest expert episode it finishes in 3-42%
+(200 episodes per task, measured when the limits were set), while the expert needs at most
+2/3 of the limit."""
 
 
 def _register_spec(spec: TaskSpec) -> None:
@@ -100,17 +105,17 @@ def _register_spec(spec: TaskSpec) -> None:
 _register_spec(TaskSpec(
     "MoveBlockOutAndBack", "back_and_forth",
     "move the block to the other pad and then bring it back", 2,
-    ("reach", "carry_out", "at_far_pad", "carry_back"), 140))
+    ("reach", "carry_out", "at_far_pad", "carry_back"), 100))
 _register_spec(TaskSpec(
     "CookAndReturn", "back_and_forth",
     "cook the item on the other pad and then bring it back", 2,
-    ("reach", "carry_to_skillet", "on_skillet", "carry_to_plate"), 160))
+    ("reach", "carry_to_skillet", "on_skillet", "carry_to_plate"), 110))
 _register_spec(TaskSpec(
     "MoveBlockToOtherGrid", "crossing_path",
-    "move the block to the other grid", 2, ("reach", "carry"), 100))
+    "move the block to the other grid", 2, ("reach", "carry"), 70))
 _register_spec(TaskSpec(
     "MoveBlockToOppositeGrid", "crossing_path",
-    "move the block to the opposite grid", 4, ("reach", "carry"), 100))
+    "move the block to the opposite grid", 4, ("reach", "carry"), 75))
 
 FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
 
@@ -235,13 +240,16 @@ class AliasedTableEnv(gym.Env):
 
     # --- episode set-up -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Start an episode. ``options={"start_place": k}`` fixes where the object starts
-        (the layout still comes from ``seed``), which lets tests put two intents into one
-        layout."""
+        """Start an episode. For crossing-path tasks ``options={"start_place": k}`` fixes
+        where the object starts (the layout still comes from ``seed``), which puts two intents
+        into one layout."""
         super().reset(seed=seed)
         rng = self.np_random
         self.places, start = self._sample_layout(rng)
         if options and "start_place" in options:
+            if self.task.family != "crossing_path":
+                raise ValueError(f"options['start_place'] on {self.spec_name}; accepted only by "
+                                 "crossing-path tasks (back-and-forth ones always start on A)")
             k = int(options["start_place"])
             if not 0 <= k < len(self.places):
                 raise ValueError(f"start_place={k}; accepted: 0..{len(self.places) - 1}")
@@ -335,9 +343,9 @@ class AliasedTableEnv(gym.Env):
     def _update_rest(self) -> None:
         """Count, for every place, the consecutive steps the released object rests on it."""
         obj = np.array(self.obj.position)
-        resting = (not self.holding) and self.obj.velocity.length < REST_SPEED
+        # A released object never moves (nothing pushes it), so "resting" is "not held".
         for k, p in enumerate(self.places):
-            if resting and np.hypot(*(obj - p)) <= REST_TOL:
+            if not self.holding and np.abs(obj - p).max() <= REST_TOL:
                 self.rested_on[k] += 1
             else:
                 self.rested_on[k] = 0
@@ -366,7 +374,14 @@ class AliasedTableEnv(gym.Env):
         raise NotImplementedError
 
     def _alias_count(self) -> int:
-        """How many continuations the current frame alone leaves plausible."""
+        """How many continuations the current frame alone leaves plausible.
+
+        While the object is held, the frame never shows which leg or source the carry
+        belongs to, wherever the gripper is (so on a learned policy's rollouts held frames off
+        the expert's line count too). Frames with the object on a place and the gripper open
+        over it are not counted (except during CookAndReturn's dwell): the continuation is the
+        same in every leg ("grasp it, carry it to the other place"), although in
+        back-and-forth tasks the intent id of the start (0) and of the far pad (1) differ."""
         return self.task.num_intents if self.holding else 1
 
     # --- observation and info -------------------------------------------------------------
@@ -416,20 +431,46 @@ class AliasedTableEnv(gym.Env):
     # --- analysis -------------------------------------------------------------------------
     def chunk_intent(self, actions) -> int:
         """Which intent id a proposed chunk of actions (H, 3) heads for, judged from the true
-        state now: the intent whose destination the chunk's last target gets closest to,
-        relative to where the agent is. Returns -1 if the chunk moves less than 0.02 toward
-        any destination (for example a chunk that only releases or waits)."""
+        state now (the mode-switching analysis uses it).
+
+        The chunk is run through the gripper and the speed-limited controller (no physics:
+        a held object moves with the gripper). The first decisive event names the intent:
+        releasing the held object on the destination of intent z gives z; otherwise, if the
+        object is held at the chunk's end, the intent whose destination the carry got closest
+        to (by more than 0.02 table units). A chunk that never holds the object gives
+        ``_idle_intent()`` (CookAndReturn: "leave it cooking" = 0 while the item rests on the
+        skillet; -1 elsewhere). -1 also means: released off every destination, or no
+        progress toward any."""
         actions = np.asarray(actions, dtype=np.float64)
-        if actions.ndim != 2 or actions.shape[1] != 3:
-            raise ValueError(f"actions have shape {actions.shape}; accepted: (H, 3)")
+        if actions.ndim != 2 or actions.shape[1] != 3 or len(actions) == 0:
+            raise ValueError(f"actions have shape {actions.shape}; accepted: (H, 3) with H >= 1")
         if not np.all(np.isfinite(actions)):
             raise ValueError("actions contain NaN or inf; accepted: finite values")
-        final = np.clip(actions[-1, :2], -AGENT_LIMIT, AGENT_LIMIT)
-        agent = np.array(self.agent.position)
         dests = self.intent_destinations()
-        progress = np.hypot(*(agent - dests).T) - np.hypot(*(final - dests).T)
+        pos = np.array(self.agent.position)
+        obj = np.array(self.obj.position)
+        holding, closed = self.holding, self.gripper_closed
+        held_from = pos.copy() if holding else None
+        for a in np.clip(actions, -1.0, 1.0):
+            close = a[2] > 0
+            if close and not closed and not holding and np.hypot(*(obj - pos)) <= GRASP_RADIUS:
+                holding, held_from = True, pos.copy()
+            elif not close and holding:
+                off = np.abs(dests - pos).max(axis=1)
+                return int(np.argmin(off)) if off.min() <= REST_TOL else -1
+            closed = close
+            delta = np.clip(a[:2], -AGENT_LIMIT, AGENT_LIMIT) - pos
+            dist = float(np.hypot(*delta))
+            pos = pos + (delta * (MAX_SPEED / dist) if dist > MAX_SPEED else delta)
+        if not holding:  # it never held the object (a release returned above)
+            return self._idle_intent()
+        progress = np.hypot(*(held_from - dests).T) - np.hypot(*(pos - dests).T)
         best = int(np.argmax(progress))
         return best if progress[best] > 0.02 else -1
+
+    def _idle_intent(self) -> int:
+        """The intent of a chunk that leaves the object where it is."""
+        return -1
 
 
 def _two_places(rng: np.random.Generator) -> np.ndarray:
@@ -492,6 +533,17 @@ class CookAndReturnEnv(_BackAndForthEnv):
 
     spec_name = "CookAndReturn"
     dwell = DWELL_STEPS
+
+    def _on_skillet(self) -> bool:
+        return (not self.holding) and self.rested_on[1] > 0
+
+    def _alias_count(self):
+        # The dwell frames are identical: "keep waiting" (intent 0) and "take it back now"
+        # (intent 1, once it has cooked DWELL_STEPS steps) look the same.
+        return 2 if self._on_skillet() else super()._alias_count()
+
+    def _idle_intent(self):
+        return 0 if self._on_skillet() else -1
 
 
 class MoveBlockToOtherGridEnv(AliasedTableEnv):
@@ -610,6 +662,7 @@ class Demos:
     instruction: str
     image_size: int
     seed: int
+    cache_key: str  # what made them: task, episodes asked for, seed, size, toy_env.py's hash
     images: np.ndarray
     proprio: np.ndarray
     actions: np.ndarray
@@ -645,6 +698,7 @@ class Demos:
                     f, format_version=np.int64(DEMO_FORMAT_VERSION),
                     task_id=np.str_(self.task_id), instruction=np.str_(self.instruction),
                     image_size=np.int64(self.image_size), seed=np.int64(self.seed),
+                    cache_key=np.str_(self.cache_key),
                     **{k: getattr(self, k) for k in DEMO_ARRAYS})
             os.replace(tmp, path)
         except BaseException:
@@ -665,8 +719,8 @@ class Demos:
         if version != DEMO_FORMAT_VERSION:
             raise ValueError(f"{path}: demo format version {version}; accepted: "
                              f"{DEMO_FORMAT_VERSION} (collect the demos again)")
-        missing = [k for k in ("task_id", "instruction", "image_size", "seed", *DEMO_ARRAYS)
-                   if k not in data]
+        missing = [k for k in ("task_id", "instruction", "image_size", "seed", "cache_key",
+                               *DEMO_ARRAYS) if k not in data]
         if missing:
             raise ValueError(f"{path}: missing fields {missing}")
         s = int(data["image_size"])
@@ -677,13 +731,23 @@ class Demos:
                 raise ValueError(f"{path}: field {k!r} has shape {data[k].shape} and dtype "
                                  f"{data[k].dtype}; expected {want} and {np.dtype(dtype)}")
         return cls(task_id=str(data["task_id"]), instruction=str(data["instruction"]),
-                   image_size=s, seed=int(data["seed"]), **{k: data[k] for k in DEMO_ARRAYS})
+                   image_size=s, seed=int(data["seed"]), cache_key=str(data["cache_key"]),
+                   **{k: data[k] for k in DEMO_ARRAYS})
+
+
+def _source_hash() -> str:
+    """Short hash of this file: demos cached by another version are collected again."""
+    import hashlib
+    with open(__file__, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()[:16]
 
 
 def episode_seeds(seed: int, n: int, split: str = "train") -> list[int]:
     """Reset seeds of ``n`` episodes; the "train" (demos) and "eval" ranges never overlap."""
     if split not in ("train", "eval"):
         raise ValueError(f"split={split!r}; accepted: 'train' or 'eval'")
+    if not 0 <= seed < 1000:
+        raise ValueError(f"seed={seed}; accepted: 0 <= seed < 1000")
     if not 0 <= n < 10**6:
         raise ValueError(f"n={n}; accepted: 0 <= n < 1000000")
     base = (0 if split == "train" else 10**9) + int(seed) * 10**6
@@ -719,16 +783,20 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
                   image_size: int = DEFAULT_IMAGE_SIZE, path=None) -> Demos:
     """Roll out the expert on ``n_episodes`` seeded episodes (seeds from ``episode_seeds``).
 
-    If ``path`` is given and holds demos made with the same arguments, they are loaded
-    instead; otherwise the new demos are saved there. Failed expert episodes are skipped."""
+    If ``path`` is given and holds demos made with the same arguments by the same version of
+    this file (its hash is part of the cache key), they are loaded instead; otherwise the new
+    demos are saved there. Failed expert episodes are skipped."""
     import os
     task_id = resolve_task(task_id)
     if not 1 <= n_episodes < 10**6:
         raise ValueError(f"n_episodes={n_episodes}; accepted: 1 <= n_episodes < 1000000")
+    key = f"{task_id}|{n_episodes}|{seed}|{image_size}|{_source_hash()}"
     if path is not None and os.path.exists(path):
-        demos = Demos.load(path)
-        if (demos.task_id, demos.image_size, demos.seed, demos.n_episodes) == \
-                (task_id, image_size, seed, n_episodes):
+        try:
+            demos = Demos.load(path)
+        except ValueError:
+            demos = None  # an old or broken cache file is simply made again
+        if demos is not None and demos.cache_key == key:
             return demos
     cols: dict[str, list] = {k: [] for k in DEMO_ARRAYS}
     kept = 0
@@ -748,7 +816,7 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
         kept += 1
     arrays = {k: np.asarray(v, dtype=DEMO_ARRAYS[k][0]) for k, v in cols.items()}
     demos = Demos(task_id=task_id, instruction=TASKS[task_id].instruction,
-                  image_size=image_size, seed=seed, **arrays)
+                  image_size=image_size, seed=seed, cache_key=key, **arrays)
     if path is not None:
         demos.save(path)
     return demos

@@ -124,53 +124,137 @@ def test_crossing_path_alias_is_real(task, n_places):
             d = _min_pixel_distance(_images(carried[k]), _images(carried[partner]))
             assert d.max() <= ALIAS_TOL
         if n_places == 4:
+            # every frame labelled 4-way has a same-looking frame in each of the other runs
             centre = [np.stack([r["obs"]["image"] for r in c if r["info"]["num_intents"] == 4])
                       .astype(np.float32) for c in carried]
             assert all(len(c) > 0 for c in centre)
             for i in range(4):
                 for j in range(4):
                     if i != j:
-                        assert _min_pixel_distance(centre[i], centre[j]).min() <= ALIAS_TOL
+                        d = _min_pixel_distance(centre[i], _images(carried[j]))
+                        assert d.max() <= ALIAS_TOL
+
+
+def test_cook_dwell_frames_are_identical_and_marked():
+    """While the item cooks, the frames do not change: waiting (intent 0) and taking it back
+    (intent 1, after DWELL_STEPS) look the same, and all are marked ambiguous."""
+    records, _ = toy_env.run_expert_episode("CookAndReturn", 2)
+    dwell = [r for r in records if r["info"]["phase"] == 2]
+    d = toy_env.DWELL_STEPS
+    assert len(dwell) == d  # it rests d steps: d - 1 waiting frames, then the grasp frame
+    imgs = _images(dwell)
+    assert np.abs(imgs - imgs[0]).max() <= ALIAS_TOL
+    assert [r["info"]["intent"] for r in dwell] == [0] * (d - 1) + [1]
+    assert all(r["info"]["ambiguous"] and r["info"]["num_intents"] == 2 for r in dwell)
+
+
+def test_start_place_only_for_crossing_tasks():
+    env = toy_env.make_env("MoveBlockOutAndBack")
+    with pytest.raises(ValueError, match="start_place.*only by crossing-path tasks"):
+        env.reset(seed=0, options={"start_place": 1})
 
 
 @pytest.mark.parametrize("task_id", TASK_IDS)
 def test_outside_windows_nearest_neighbour_has_the_same_intent(task_id):
-    """Outside ambiguity windows the frame tells the intent: a frame's nearest neighbour in
-    pixel space (any other frame of 12 episodes) has the same intent >= 90% of the time.
-    Inside the windows it is much less often so (the alias)."""
+    """The issue's retrieval check: a frame's nearest neighbour in pixel space (any other
+    frame of 12 episodes) has the same intent >= 90% of the time outside the windows. That
+    neighbour is mostly the next or previous frame, so this alone shows little; the contrast
+    inside back-and-forth windows (the neighbour is the other leg's identical frame) and the
+    same-layout test below carry the weight."""
     demos = toy_env.collect_demos(task_id, 12, seed=3)
     x = demos.images.reshape(len(demos), -1).astype(np.float32)
     sq = (x * x).sum(1)
     d = sq[:, None] + sq[None] - 2 * x @ x.T
     np.fill_diagonal(d, np.inf)
-    nn = d.argmin(1)
-    same = demos.intent[nn] == demos.intent
-    outside = ~demos.ambiguous
-    assert same[outside].mean() >= 0.9
+    same = demos.intent[d.argmin(1)] == demos.intent
+    assert same[~demos.ambiguous].mean() >= 0.9
     if toy_env.TASKS[task_id].family == "back_and_forth":
-        assert same[demos.ambiguous].mean() <= 0.75  # out and back frames are neighbours
+        assert same[demos.ambiguous].mean() <= 0.75
 
 
 @pytest.mark.parametrize("task_id", TASK_IDS)
-def test_chunk_intent_reads_the_heading(task_id):
+def test_outside_windows_no_other_intent_looks_the_same(task_id):
+    """In one layout, no frame outside the ambiguity windows has a same-looking frame of
+    another intent (crossing-path: the runs from every start place of the layout)."""
+    n = toy_env.TASKS[task_id].num_intents  # crossing-path: one place per intent
+    for seed in range(3):
+        if toy_env.TASKS[task_id].family == "crossing_path":
+            runs = [toy_env.run_expert_episode(task_id, seed, options={"start_place": k})[0]
+                    for k in range(n)]
+        else:
+            runs = [toy_env.run_expert_episode(task_id, seed)[0]]
+        records = [r for run in runs for r in run]
+        imgs = _images(records)
+        intents = np.array([r["info"]["intent"] for r in records])
+        outside = np.array([not r["info"]["ambiguous"] for r in records])
+        for i in np.flatnonzero(outside):
+            other = intents != intents[i]
+            if other.any():
+                assert _min_pixel_distance(imgs[i:i + 1], imgs[other])[0] > ALIAS_TOL
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_chunk_intent_reads_real_expert_chunks(task_id):
+    """The expert's own 8-step chunks, from every window frame whose intent does not change
+    within the chunk, are read as the episode's intent; a chunk carrying the object toward
+    another intent's destination is read as that intent."""
+    h = 8
     records, _ = toy_env.run_expert_episode(task_id, 7)
     env = toy_env.make_env(task_id).unwrapped
     env.reset(seed=7)
+    actions = np.stack([r["action"] for r in records])
+    intents = [r["info"]["intent"] for r in records]
     checked = 0
-    for rec in records:
-        if rec["info"]["ambiguous"] and env.chunk_intent(np.stack([rec["action"]] * 8)) != -1:
-            dest = env.intent_destinations()
-            # the expert's chunk heads for the episode's intent ...
-            assert env.chunk_intent(np.stack([rec["action"]] * 8)) == rec["info"]["intent"]
-            # ... and a chunk toward another intent's destination is read as that intent
-            other = (rec["info"]["intent"] + 1) % len(dest)
-            fake = np.tile(np.r_[dest[other], 1.0], (8, 1))
-            if np.hypot(*(np.array(env.agent.position) - dest[other])) > 0.1:
-                assert env.chunk_intent(fake) == other
+    for t, rec in enumerate(records):
+        window = intents[t:t + h]
+        if rec["info"]["ambiguous"] and len(window) == h and len(set(window)) == 1:
+            assert env.chunk_intent(actions[t:t + h]) == intents[t], t
             checked += 1
+            if env.holding:
+                dest = env.intent_destinations()
+                for other in range(len(dest)):
+                    agent = np.array(env.agent.position)
+                    if other != intents[t] and np.hypot(*(agent - dest[other])) > 0.1:
+                        fake = np.tile(np.r_[dest[other], 1.0], (h, 1))
+                        assert env.chunk_intent(fake) == other
         env.step(rec["action"])
     assert checked >= 5
+
+
+def test_chunk_intent_events():
+    env = toy_env.make_env("MoveBlockOutAndBack").unwrapped
+    env.reset(seed=0)
+    a, b = env.places
+    # not holding, the gripper over nothing: no heading
     assert env.chunk_intent(np.tile(np.r_[np.array(env.agent.position), -1.0], (8, 1))) == -1
+    while not env.holding:
+        env.step(toy_env.expert_action(env))
+    # a chunk that carries to B and releases there is the outbound intent, even if the chunk
+    # then turns back toward A (the first decisive event counts)
+    to_b = [np.r_[b, 1.0]] * 30 + [np.r_[b, -1.0]] + [np.r_[a, 1.0]] * 3
+    assert env.chunk_intent(np.stack(to_b)) == 0
+    # releasing mid-way puts the block on no destination
+    assert env.chunk_intent(np.stack([np.r_[b, 1.0]] * 3 + [np.r_[b, -1.0]])) == -1
+
+
+def test_chunk_intent_at_the_four_way_centre_and_in_the_dwell():
+    env = toy_env.make_env("MoveBlockToOppositeGrid").unwrapped
+    env.reset(seed=1)
+    while env._alias_count() != 4:
+        env.step(toy_env.expert_action(env))
+    for k, place in enumerate(env.intent_destinations()):
+        assert env.chunk_intent(np.tile(np.r_[place, 1.0], (8, 1))) == k
+
+    env = toy_env.make_env("CookAndReturn").unwrapped
+    env.reset(seed=1)
+    while not env._on_skillet():
+        env.step(toy_env.expert_action(env))
+    here = np.array(env.agent.position)
+    plate = env.places[0]
+    wait = np.tile(np.r_[here, -1.0], (8, 1))
+    take_back = np.stack([np.r_[here, 1.0]] + [np.r_[plate, 1.0]] * 7)
+    assert env.chunk_intent(wait) == 0  # leave it cooking
+    assert env.chunk_intent(take_back) == 1
 
 
 def test_fuzz_random_and_extreme_actions():
@@ -212,17 +296,23 @@ def test_demo_file_round_trip_and_errors(tmp_path):
     assert back.task_id == demos.task_id and back.instruction == demos.instruction
     for key in toy_env.DEMO_ARRAYS:
         np.testing.assert_array_equal(back[key], demos[key])
-    # collect_demos with a path reuses a matching file
+    # collect_demos with a path reuses a matching file, and makes a stale one again
     again = toy_env.collect_demos("MoveBlockToOtherGrid", 2, seed=0, image_size=32, path=path)
     assert again.images.tobytes() == demos.images.tobytes()
+    stale = toy_env.Demos(**{**vars(demos), "cache_key": "old", "images": demos.images * 0})
+    stale.save(path)
+    fresh = toy_env.collect_demos("MoveBlockToOtherGrid", 2, seed=0, image_size=32, path=path)
+    assert fresh.images.tobytes() == demos.images.tobytes()
+    assert toy_env.Demos.load(path).cache_key == demos.cache_key
 
     fields = {k: getattr(demos, k) for k in toy_env.DEMO_ARRAYS}
-    meta = dict(task_id=demos.task_id, instruction=demos.instruction, image_size=32, seed=0)
+    meta = dict(task_id=demos.task_id, instruction=demos.instruction, image_size=32, seed=0,
+                cache_key=demos.cache_key)
     np.savez(tmp_path / "v0.npz", format_version=0, **meta, **fields)
-    with pytest.raises(ValueError, match="format version 0; accepted: 1"):
+    with pytest.raises(ValueError, match="format version 0; accepted: 2"):
         toy_env.Demos.load(tmp_path / "v0.npz")
     bad = dict(fields, images=fields["images"][:-1])
-    np.savez(tmp_path / "shape.npz", format_version=1, **meta, **bad)
+    np.savez(tmp_path / "shape.npz", format_version=2, **meta, **bad)
     with pytest.raises(ValueError, match="field 'images' has shape"):
         toy_env.Demos.load(tmp_path / "shape.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
