@@ -1,0 +1,107 @@
+"""Fast end-to-end checks of train_toy.py: a tiny run writes a valid results file, resume
+after an interruption ends where an uninterrupted run ends, and bad flags are refused."""
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import train_toy as tt
+
+RESULT_KEYS = {"policy", "task", "success_rate", "success_ci", "n_episodes", "icc_l2_mean",
+               "icc_l2_p90", "icc_l2_std", "p_switch_rollout", "p_switch_model",
+               "p_switch_theory", "train_seconds", "eval_seconds", "seed", "history_ablation",
+               "config"}
+
+
+def tiny(tmp_path, **kw):
+    base = dict(tasks="MoveBlockToOtherGrid", policies="frame,intent", steps=6, eval_every=3,
+                n_demos=10, eval_episodes=2, batch_size=8, warmup_steps=2,
+                model_samples=4, out=str(tmp_path / "run"), figures=False)
+    base.update(kw)
+    return tt.TrainConfig(**base)
+
+
+@pytest.fixture(autouse=True)
+def _small_pretraining(monkeypatch):
+    """The geometry pretraining takes ~30 s at full length; a few steps prove the plumbing."""
+    real = tt.ivm.pretrain_history_encoder
+
+    def short(*args, **kwargs):
+        return real(*args, **{**kwargs, "frame_steps": 5, "window_steps": 5})
+
+    monkeypatch.setattr(tt.ivm, "pretrain_history_encoder", short)
+
+
+def test_tiny_run_writes_a_valid_results_file(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = tiny(tmp_path)
+    records = tt.run(cfg)
+    path = os.path.join(cfg.out, "results.json")
+    saved = json.load(open(path))
+    assert len(saved) == len(records) == 2  # (frame, intent) x one task
+    for rec in saved:
+        assert RESULT_KEYS <= set(rec)
+        assert rec["n_episodes"] == 2 and 0.0 <= rec["success_rate"] <= 1.0
+        lo, hi = rec["success_ci"]
+        assert 0.0 <= lo <= rec["success_rate"] <= hi <= 1.0
+        assert np.isnan(rec["p_switch_theory"]) or rec["p_switch_theory"] == 0.5  # M = 2
+    assert {r["policy"] for r in saved} == {"frame", "intent"}
+    # the saved policies load back and evaluate (--eval-only)
+    again = tt.run(tiny(tmp_path, eval_only=True, history_ablation="shuffle"))
+    assert os.path.exists(os.path.join(cfg.out, "results_shuffle.json"))
+    assert all(r["history_ablation"] == "shuffle" for r in again)
+
+
+def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    torch.set_num_threads(1)
+    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], tiny(tmp_path), 48)
+    straight = tiny(tmp_path, out=str(tmp_path / "a"), steps=8)
+    p1, log1 = tt.train_policy("intent", straight, demos)
+    broken = tiny(tmp_path, out=str(tmp_path / "b"), steps=8)
+    with pytest.raises(KeyboardInterrupt):
+        tt.train_policy("intent", broken, demos, interrupt_at=5)
+    assert tt.load_checkpoint(os.path.join(broken.out, "intent", "checkpoint.pt"))["step"] == 5
+    resumed = tiny(tmp_path, out=str(tmp_path / "b"), steps=8, resume=True)
+    p2, log2 = tt.train_policy("intent", resumed, demos)
+    for (k, a), (_, b) in zip(p1.state_dict().items(), p2.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=k)
+    assert log1["held_out_loss"] == pytest.approx(log2["held_out_loss"])
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(b"\x80\x04garbage")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        tt.load_checkpoint(str(path))
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--policies", "frame,bogus"], "policy 'bogus'; accepted"),
+    (["--tasks", "Nope"], "unknown task 'Nope'"),
+    (["--history-ablation", "erase"], "history_ablation='erase'; accepted"),
+    (["--steps", "0"], "steps=0; accepted"),
+])
+def test_bad_flags_are_refused_with_the_accepted_values(flags, message, capsys):
+    with pytest.raises(SystemExit):
+        tt.main(flags + ["--out", "/nonexistent/never-written"])
+    assert message in capsys.readouterr().err
+
+
+def test_lr_schedule_warms_up_holds_then_decays():
+    cfg = tt.TrainConfig(steps=100, warmup_steps=10, decay_start=0.7)
+    assert tt.lr_factor(0.0, 0, cfg) == pytest.approx(0.1)
+    assert tt.lr_factor(0.5, 50, cfg) == 1.0
+    assert tt.lr_factor(1.0, 100, cfg) == pytest.approx(0.1)
+    assert 0.1 < tt.lr_factor(0.85, 85, cfg) < 1.0
+
+
+def test_task_selection():
+    assert tt.TrainConfig(tasks="crossing_path").task_ids() == [
+        "IntentVLAMini/MoveBlockToOtherGrid-v0", "IntentVLAMini/MoveBlockToOppositeGrid-v0"]
+    assert len(tt.TrainConfig(tasks="all").task_ids()) == 4
+    assert tt.TrainConfig(tasks="CookAndReturn").task_ids() == [
+        "IntentVLAMini/CookAndReturn-v0"]
+    assert np.all([t in tt.toy_env.TASKS for t in tt.TrainConfig().task_ids()])
