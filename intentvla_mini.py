@@ -1255,12 +1255,12 @@ class IntentVLAPolicy(nn.Module):
         atomically (a temporary file in the same folder, then os.replace)."""
         directory = os.fspath(directory)
         os.makedirs(directory, exist_ok=True)
-        _atomic_write(os.path.join(directory, CONFIG_FILE),
+        atomic_write(os.path.join(directory, CONFIG_FILE),
                       lambda f: f.write(json.dumps(self.config.to_dict(), indent=2).encode()))
-        _atomic_write(os.path.join(directory, NORM_FILE),
+        atomic_write(os.path.join(directory, NORM_FILE),
                       lambda f: f.write(json.dumps(self.normalization_stats(), indent=2).encode()))
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        _atomic_write(os.path.join(directory, WEIGHTS_FILE), lambda f: torch.save(state, f))
+        atomic_write(os.path.join(directory, WEIGHTS_FILE), lambda f: torch.save(state, f))
 
     @classmethod
     def from_pretrained(cls, directory) -> "IntentVLAPolicy":
@@ -1296,7 +1296,9 @@ class IntentVLAPolicy(nn.Module):
         return policy
 
 
-def _atomic_write(path: str, write: Callable) -> None:
+def atomic_write(path: str, write: Callable) -> None:
+    """Call ``write(f)`` on a temporary file in the folder of ``path``, then rename it over
+    ``path``: a crash or Ctrl-C never leaves a half-written file."""
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
     try:
         with os.fdopen(fd, "wb") as f:

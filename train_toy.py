@@ -27,7 +27,6 @@ import math
 import os
 import random
 import sys
-import tempfile
 import time
 from typing import Iterable
 
@@ -214,17 +213,8 @@ def seed_everything(seed: int) -> None:
 def atomic_torch_save(obj, path: str) -> None:
     """torch.save to a temporary file in the same folder, then rename: a crash or Ctrl-C
     never leaves a half-written checkpoint."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    ivm.atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def load_checkpoint(path: str) -> dict:
@@ -240,12 +230,8 @@ def load_checkpoint(path: str) -> dict:
 
 
 def write_json(path: str, obj) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    ivm.atomic_write(path, lambda f: f.write(json.dumps(obj, indent=2).encode()))
 
 
 class ProgressBar:

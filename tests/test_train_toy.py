@@ -71,6 +71,7 @@ def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, monkeypatch):
     assert log1["held_out_loss"] == pytest.approx(log2["held_out_loss"])
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")  # the garbage bytes' header
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     path = tmp_path / "checkpoint.pt"
     path.write_bytes(b"\x80\x04garbage")
