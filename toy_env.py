@@ -754,16 +754,34 @@ def episode_seeds(seed: int, n: int, split: str = "train") -> list[int]:
     return [base + i for i in range(n)]
 
 
+def perturbed_action(action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A mistake to execute in place of the expert's action (DART-style demo noise): the
+    target pushed off by N(0, 0.1^2) per axis, and the gripper command flipped half of the
+    time. The demos still record the expert's action, so the policy learns to recover from
+    mistakes of its own (a grasp missed by closing early, a block dropped in mid-carry)."""
+    out = action.copy()
+    out[:2] += rng.normal(0.0, 0.1, size=2)
+    if rng.random() < 0.5:
+        out[2] = -out[2]
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+
 def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZE,
-                       render_size: int | None = None, options: dict | None = None):
+                       render_size: int | None = None, options: dict | None = None,
+                       perturb: float = 0.0):
     """Roll out the expert once. Returns (list of per-step records, success). Each record
-    holds the observation before the step, the action, the info before the step, the
-    geometry vector and, if ``render_size`` is given, a larger rendered frame."""
+    holds the observation before the step, the expert's action, the info before the step,
+    the geometry vector and, if ``render_size`` is given, a larger rendered frame. With
+    ``perturb`` > 0 each step executes ``perturbed_action`` instead, with that probability
+    (its own random stream, seeded by ``seed``)."""
+    if not 0.0 <= perturb < 1.0:
+        raise ValueError(f"perturb={perturb}; accepted: 0 <= perturb < 1")
     kwargs = {"image_size": image_size}
     if render_size:
         kwargs.update(render_mode="rgb_array", render_size=render_size)
     env = make_env(task, **kwargs)
     obs, info = env.reset(seed=seed, options=options)
+    noise = np.random.default_rng(seed)
     records, success = [], False
     while True:
         action = expert_action(env)
@@ -771,7 +789,10 @@ def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZ
         if render_size:
             rec["frame"] = env.render()
         records.append(rec)
-        obs, _, terminated, truncated, info = env.step(action)
+        executed = action
+        if perturb and noise.random() < perturb:
+            executed = perturbed_action(action, noise)
+        obs, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             success = bool(info["is_success"])
             break
@@ -780,8 +801,9 @@ def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZ
 
 
 def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
-                  image_size: int = DEFAULT_IMAGE_SIZE, path=None) -> Demos:
-    """Roll out the expert on ``n_episodes`` seeded episodes (seeds from ``episode_seeds``).
+                  image_size: int = DEFAULT_IMAGE_SIZE, path=None, perturb: float = 0.0) -> Demos:
+    """Roll out the expert on ``n_episodes`` seeded episodes (seeds from ``episode_seeds``),
+    executing a ``perturbed_action`` with probability ``perturb`` per step (0: clean demos).
 
     If ``path`` is given and holds demos made with the same arguments by the same version of
     this file (its hash is part of the cache key), they are loaded instead; otherwise the new
@@ -790,7 +812,7 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
     task_id = resolve_task(task_id)
     if not 1 <= n_episodes < 10**6:
         raise ValueError(f"n_episodes={n_episodes}; accepted: 1 <= n_episodes < 1000000")
-    key = f"{task_id}|{n_episodes}|{seed}|{image_size}|{_source_hash()}"
+    key = f"{task_id}|{n_episodes}|{seed}|{image_size}|{perturb}|{_source_hash()}"
     if path is not None and os.path.exists(path):
         try:
             demos = Demos.load(path)
@@ -801,7 +823,7 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
     cols: dict[str, list] = {k: [] for k in DEMO_ARRAYS}
     kept = 0
     for ep_seed in episode_seeds(seed, n_episodes):
-        records, success = run_expert_episode(task_id, ep_seed, image_size)
+        records, success = run_expert_episode(task_id, ep_seed, image_size, perturb=perturb)
         if not success:
             continue
         for t, rec in enumerate(records):

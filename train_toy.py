@@ -67,6 +67,10 @@ class TrainConfig:
     grad_clip: float = _field(1.0, "gradient-norm clip (the paper: 1.0)")
     seed: int = _field(0, "seed of torch, numpy, the demos and the evaluation episodes")
     n_demos: int = _field(200, "expert episodes per task (10%% of them are held out)")
+    demo_perturb: float = _field(0.0, "probability per demo step of executing a mistake "
+                                      "instead of the expert's action (toy_env."
+                                      "perturbed_action; the label stays the expert's), so "
+                                      "that the policies see how to recover")
     eval_every: int = _field(250, "steps between held-out loss measurements and checkpoints")
     eval_episodes: int = _field(50, "closed-loop evaluation episodes per task and policy")
     history_window: str = _field("last", "history window rule: " + ", ".join(ivm.WINDOW_RULES))
@@ -116,6 +120,15 @@ class TrainConfig:
                      "history_k", "chunk_size", "replan"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}; accepted: an integer >= 1")
+        if self.replan >= self.chunk_size:
+            raise ValueError(f"replan={self.replan}; accepted: 1 <= replan < chunk_size = "
+                             f"{self.chunk_size} (ICC-L2 and P_switch need overlapping chunks)")
+        if self.minutes < 0 or self.lr <= 0 or not 0.0 <= self.decay_start <= 1.0:
+            raise ValueError(f"minutes={self.minutes}, lr={self.lr}, decay_start="
+                             f"{self.decay_start}; accepted: minutes >= 0, lr > 0, "
+                             "0 <= decay_start <= 1")
+        if not 0.0 <= self.demo_perturb < 1.0:
+            raise ValueError(f"demo_perturb={self.demo_perturb}; accepted: 0 <= p < 1")
         if self.eval_episodes < 0 or self.n_demos < 10:
             raise ValueError(f"eval_episodes={self.eval_episodes}, n_demos={self.n_demos}; "
                              "accepted: eval_episodes >= 0, n_demos >= 10")
@@ -268,8 +281,10 @@ def load_demos(task_ids: list[str], cfg: TrainConfig, image_size: int) -> dict[s
     out = {}
     for task_id in task_ids:
         name = toy_env.TASKS[task_id].name
-        path = os.path.join("demos_cache", f"{name}-n{cfg.n_demos}-s{cfg.seed}-{image_size}px.npz")
-        out[task_id] = toy_env.collect_demos(task_id, cfg.n_demos, cfg.seed, image_size, path=path)
+        path = os.path.join("demos_cache", f"{name}-n{cfg.n_demos}-s{cfg.seed}-{image_size}px"
+                                           f"-p{cfg.demo_perturb}.npz")
+        out[task_id] = toy_env.collect_demos(task_id, cfg.n_demos, cfg.seed, image_size,
+                                             path=path, perturb=cfg.demo_perturb)
     return out
 
 
@@ -330,6 +345,13 @@ def _cat_batches(parts: list[dict]) -> dict:
 
 
 # ----------------------------------------------------------------------------- training
+def training_fields(cfg: TrainConfig) -> dict:
+    """The settings a checkpoint depends on (a resume must use the same ones)."""
+    skip = {"resume", "eval_only", "out", "threads", "figures", "eval_episodes",
+            "history_ablation", "model_samples"}
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
+
+
 def lr_factor(progress: float, step: int, cfg: TrainConfig) -> float:
     """Warm-up, constant, then a cosine decay to 10% over the last (1 - decay_start)."""
     if step < cfg.warmup_steps:
@@ -372,6 +394,12 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     step = 0
     ckpt = load_checkpoint(ckpt_path) if cfg.resume and os.path.exists(ckpt_path) else None
     if ckpt is not None:
+        saved = json.loads(ckpt.get("train_config", "{}"))
+        changed = {k: (saved.get(k), v) for k, v in training_fields(cfg).items()
+                   if saved.get(k) != v}
+        if changed:
+            raise ValueError(f"{ckpt_path}: --resume with other training settings "
+                             f"(saved, now): {changed}; accepted: the settings it was made with")
         policy.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optim"])
         gen.set_state(ckpt["generator"])
@@ -394,7 +422,8 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
 
     def save():
         state = {"model": policy.state_dict(), "optim": opt.state_dict(), "step": step,
-                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "log": log}
+                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "log": log,
+                 "train_config": json.dumps(training_fields(cfg))}
         atomic_torch_save(state, ckpt_path)
 
     bar = ProgressBar(cfg.steps, f"[{variant}]")
@@ -475,7 +504,10 @@ def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samp
         decision = policy.queue_empty()
         samples = None
         if decision and info["ambiguous"] and model_samples:
-            samples = policy.sample_chunks(pobs, model_samples)
+            # On a forked RNG, so that measuring does not change the episode being measured.
+            with torch.random.fork_rng():
+                torch.manual_seed(seed * 1000 + t)
+                samples = policy.sample_chunks(pobs, model_samples)
         action = policy.select_action(pobs)
         if frames:
             pictures.append((env.render(), bool(info["ambiguous"]), t))
@@ -537,7 +569,8 @@ def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, cfg: TrainConfig) -> dic
 
 
 # ----------------------------------------------------------------------------- figures
-def plot_results(records: list[dict], logs: dict[str, dict], out: str) -> list[str]:
+def plot_results(records: list[dict], logs: dict[str, dict], out: str,
+                 suffix: str = "") -> list[str]:
     """Success bars with 95% intervals, and held-out loss curves. Returns the files written."""
     import matplotlib
     matplotlib.use("Agg")
@@ -560,7 +593,7 @@ def plot_results(records: list[dict], logs: dict[str, dict], out: str) -> list[s
     ax.set_ylabel("closed-loop success")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    path = os.path.join(out, "success.png")
+    path = os.path.join(out, f"success{suffix}.png")
     fig.savefig(path, dpi=120)
     plt.close(fig)
     written.append(path)
@@ -581,17 +614,20 @@ def plot_results(records: list[dict], logs: dict[str, dict], out: str) -> list[s
 
 
 def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
+                  model_samples: int = 0, history_ablation: str = "none", suffix: str = "",
                   every: int = 4, max_frames: int = 14) -> str:
-    """One episode of each policy from the same seed, side by side; frames inside an
-    ambiguity window have red borders."""
+    """One episode of each policy from the same seed (the episode ``evaluate`` counts for
+    that seed), side by side; frames inside an ambiguity window have red borders."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = []
     for name, policy in policies.items():
+        policy.history_ablation = history_ablation
         torch.manual_seed(seed)
-        ep = run_episode(policy, task_id, seed, frames=True)
+        ep = run_episode(policy, task_id, seed, model_samples, frames=True)
+        policy.history_ablation = "none"
         rows.append((name, ep))
     ncols = min(max_frames, max(len(range(0, len(ep["frames"]), every)) for _, ep in rows))
     fig, axes = plt.subplots(len(rows), ncols, figsize=(1.1 * ncols, 1.35 * len(rows)),
@@ -615,7 +651,7 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
     fig.suptitle(f"{toy_env.TASKS[task_id].name}, seed {seed}: every {every}th step "
                  "(red: ambiguity window)", fontsize=7)
     fig.tight_layout()
-    path = os.path.join(out, f"rollouts_{toy_env.TASKS[task_id].name}.png")
+    path = os.path.join(out, f"rollouts_{toy_env.TASKS[task_id].name}{suffix}.png")
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -669,10 +705,11 @@ def run(cfg: TrainConfig) -> list[dict]:
     write_json(os.path.join(cfg.out, RESULTS_FILE.replace(".json", f"{suffix}.json")), records)
     print(format_table(records))
     if cfg.figures:
-        files = plot_results(records, logs if not cfg.eval_only else {}, cfg.out)
+        files = plot_results(records, logs if not cfg.eval_only else {}, cfg.out, suffix)
         for task_id in task_ids:
             files.append(plot_rollouts(policies, task_id,
-                                       toy_env.episode_seeds(cfg.seed, 1, "eval")[0], cfg.out))
+                                       toy_env.episode_seeds(cfg.seed, 1, "eval")[0], cfg.out,
+                                       cfg.model_samples, cfg.history_ablation, suffix))
         print("figures: " + ", ".join(files))
     print(f"wall time of the whole job: {time.time() - t_job:.0f}s; results in {cfg.out}")
     return records

@@ -324,3 +324,26 @@ def test_filmstrip_command_writes_a_png(tmp_path):
     out = tmp_path / "strip.png"
     toy_env.main(["--task", "MoveBlockToOtherGrid", "--out", str(out), "--size", "48"])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_perturbed_demos_record_the_expert_and_stay_reproducible():
+    """With demo noise the executed actions differ from the labels, the labels are still the
+    expert's action at each visited state, the episodes still succeed, and a seed fixes it."""
+    records, success = toy_env.run_expert_episode("MoveBlockOutAndBack", 3, perturb=0.3)
+    clean, _ = toy_env.run_expert_episode("MoveBlockOutAndBack", 3)
+    assert success and len(records) != len(clean)
+    env = toy_env.make_env("MoveBlockOutAndBack").unwrapped
+    env.reset(seed=3)
+    noise = np.random.default_rng(3)
+    for rec in records:
+        np.testing.assert_array_equal(rec["action"], toy_env.expert_action(env))
+        executed = rec["action"]
+        if noise.random() < 0.3:
+            executed = toy_env.perturbed_action(rec["action"], noise)
+        env.step(executed)
+    a = toy_env.collect_demos("MoveBlockOutAndBack", 2, seed=1, perturb=0.2)
+    b = toy_env.collect_demos("MoveBlockOutAndBack", 2, seed=1, perturb=0.2)
+    assert a.actions.tobytes() == b.actions.tobytes() and a.cache_key != \
+        toy_env.collect_demos("MoveBlockOutAndBack", 2, seed=1).cache_key
+    with pytest.raises(ValueError, match="perturb=1.0; accepted"):
+        toy_env.run_expert_episode("MoveBlockOutAndBack", 0, perturb=1.0)

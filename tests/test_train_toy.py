@@ -106,3 +106,28 @@ def test_task_selection():
     assert tt.TrainConfig(tasks="CookAndReturn").task_ids() == [
         "IntentVLAMini/CookAndReturn-v0"]
     assert np.all([t in tt.toy_env.TASKS for t in tt.TrainConfig().task_ids()])
+
+
+def test_measuring_model_samples_does_not_change_the_rollout(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = tiny(tmp_path, steps=2)
+    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], cfg, 48)
+    policy, _ = tt.train_policy("frame", cfg, demos)
+    policy.eval()
+    seed = tt.toy_env.episode_seeds(0, 1, "eval")[0]
+    runs = []
+    for n in (0, 4):
+        torch.manual_seed(seed)
+        runs.append(tt.run_episode(policy, "MoveBlockToOtherGrid", seed, model_samples=n))
+    assert runs[0]["steps"] == runs[1]["steps"] and runs[0]["icc"] == runs[1]["icc"]
+    assert runs[0]["switches"] == runs[1]["switches"]
+
+
+def test_resume_refuses_other_settings_and_r_must_be_below_h(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], tiny(tmp_path), 48)
+    tt.train_policy("frame", tiny(tmp_path, steps=3), demos)
+    with pytest.raises(ValueError, match=r"--resume with other training settings.*'lr'"):
+        tt.train_policy("frame", tiny(tmp_path, steps=3, lr=0.5, resume=True), demos)
+    with pytest.raises(ValueError, match="replan=8; accepted: 1 <= replan < chunk_size = 8"):
+        tiny(tmp_path, replan=8).validate()
