@@ -242,9 +242,22 @@ def load_checkpoint(path: str) -> dict:
     return ckpt
 
 
+def _nan_to_null(obj):
+    """NaN (a metric with no samples, e.g. no in-window decision) becomes JSON null: strict
+    JSON has no NaN."""
+    if isinstance(obj, float) and math.isnan(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _nan_to_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nan_to_null(v) for v in obj]
+    return obj
+
+
 def write_json(path: str, obj) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    ivm.atomic_write(path, lambda f: f.write(json.dumps(obj, indent=2).encode()))
+    text = json.dumps(_nan_to_null(obj), indent=2, allow_nan=False)
+    ivm.atomic_write(path, lambda f: f.write(text.encode()))
 
 
 class ProgressBar:
@@ -686,8 +699,10 @@ def run(cfg: TrainConfig) -> list[dict]:
         if cfg.eval_only:
             policies[variant] = ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, variant))
             log_path = os.path.join(cfg.out, variant, "train_log.json")
-            logs[variant] = json.load(open(log_path)) if os.path.exists(log_path) else \
-                {"step": [], "train_seconds": float("nan")}
+            logs[variant] = {"step": [], "train_seconds": float("nan")}
+            if os.path.exists(log_path):
+                with open(log_path) as f:
+                    logs[variant] = json.load(f)
         else:
             policies[variant], logs[variant] = train_policy(variant, cfg, demos)
     records = []

@@ -39,14 +39,17 @@ def test_tiny_run_writes_a_valid_results_file(tmp_path, monkeypatch):
     cfg = tiny(tmp_path)
     records = tt.run(cfg)
     path = os.path.join(cfg.out, "results.json")
-    saved = json.load(open(path))
+    with open(path) as f:
+        text = f.read()
+    assert "NaN" not in text  # strict JSON: metrics without samples are null
+    saved = json.loads(text)
     assert len(saved) == len(records) == 2  # (frame, intent) x one task
     for rec in saved:
         assert RESULT_KEYS <= set(rec)
         assert rec["n_episodes"] == 2 and 0.0 <= rec["success_rate"] <= 1.0
         lo, hi = rec["success_ci"]
         assert 0.0 <= lo <= rec["success_rate"] <= hi <= 1.0
-        assert np.isnan(rec["p_switch_theory"]) or rec["p_switch_theory"] == 0.5  # M = 2
+        assert rec["p_switch_theory"] in (None, 0.5)  # M = 2, or no in-window pair
     assert {r["policy"] for r in saved} == {"frame", "intent"}
     # the saved policies load back and evaluate (--eval-only)
     again = tt.run(tiny(tmp_path, eval_only=True, history_ablation="shuffle"))
