@@ -845,6 +845,16 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
 
 
 # ----------------------------------------------------------------------------- filmstrip
+def draw_strip_cell(ax, image: np.ndarray, ambiguous: bool, title: str) -> None:
+    """One frame of a filmstrip on a matplotlib axis: red border and title inside an
+    ambiguity window (train_toy's rollout strips use it too)."""
+    ax.imshow(image)
+    ax.set_title(title, fontsize=6, color="red" if ambiguous else "black")
+    for spine in ax.spines.values():
+        spine.set_edgecolor("red" if ambiguous else "0.7")
+        spine.set_linewidth(3 if ambiguous else 0.5)
+
+
 def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
                    size: int = 128, max_frames: int = 16) -> None:
     """One row per task: every ``every``-th frame of an expert episode, titled with the step
@@ -872,14 +882,9 @@ def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
                 ax.axis("off")
                 continue
             rec = records[idx[c]]
-            ax.imshow(rec["frame"])
-            amb = rec["info"]["ambiguous"]
-            for spine in ax.spines.values():
-                spine.set_edgecolor("red" if amb else "0.7")
-                spine.set_linewidth(3 if amb else 0.5)
-            m = rec["info"]["num_intents"]
-            ax.set_title(f"t={idx[c]} z={rec['info']['intent']}" + (f" M={m}" if amb else ""),
-                         fontsize=6, color="red" if amb else "black")
+            amb, m = rec["info"]["ambiguous"], rec["info"]["num_intents"]
+            draw_strip_cell(ax, rec["frame"], amb, f"t={idx[c]} z={rec['info']['intent']}"
+                            + (f" M={m}" if amb else ""))
         axes[r][0].set_ylabel(TASKS[env_id].name, fontsize=6)
     fig.suptitle("Expert episodes (seed %d). Red border: ambiguity window (the frame alone "
                  "leaves M continuations plausible); z: latent intent" % seed, fontsize=7)

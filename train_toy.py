@@ -312,7 +312,7 @@ def concat_demos(demos: dict[str, toy_env.Demos]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def model_config(variant: str, cfg: TrainConfig, task_ids: list[str]) -> ivm.IntentVLAConfig:
+def model_config(variant: str, cfg: TrainConfig) -> ivm.IntentVLAConfig:
     """The model's config for one variant of this run."""
     return ivm.IntentVLAConfig(
         variant=variant, chunk_size=cfg.chunk_size, n_action_steps=cfg.replan,
@@ -332,15 +332,11 @@ class MultiTaskBatches:
         for d in demos.values():
             data = ivm.DemoData(policy, d)
             n_held = max(1, d.n_episodes // 10)
-            held = np.arange(d.n_episodes - n_held, d.n_episodes)
+            held = data.rows(np.arange(d.n_episodes - n_held, d.n_episodes))
             self.data.append(data)
             self.train_rows.append(data.rows(np.arange(d.n_episodes - n_held)))
-            self.held_rows.append(data.rows(held)[:: max(1, len(data.rows(held)) // 256)])
+            self.held_rows.append(held[:: max(1, len(held) // 256)])
         self.per_task = max(1, batch_size // len(self.data))
-
-    def refresh(self) -> None:
-        for data in self.data:
-            data.refresh_history_cache()
 
     def sample(self, gen: torch.Generator) -> dict:
         parts = []
@@ -397,9 +393,9 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     run_dir = os.path.join(cfg.out, variant)
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
     seed_everything(cfg.seed)
-    task_ids = list(demos)
-    policy = ivm.IntentVLAPolicy(model_config(variant, cfg, task_ids))
-    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(concat_demos(demos)))
+    table = concat_demos(demos)
+    policy = ivm.IntentVLAPolicy(model_config(variant, cfg))
+    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(table))
     opt = ivm.make_optimizer(policy.parameters(), cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     log = {"step": [], "loss": [], "held_out_loss": [], "gate": [], "lr": [],
@@ -420,7 +416,6 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
         log, step = ckpt["log"], int(ckpt["step"])
         print(f"[{variant}] resumed from {ckpt_path} at step {step}")
     elif policy.history_encoder is not None:
-        table = concat_demos(demos)
         t0 = time.time()
         ivm.pretrain_history_encoder(policy, table["images"], table["geometry"], table["episode"],
                                      table["step"], seed=cfg.seed)
@@ -431,7 +426,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     held = batches.held_out()
     counts = policy.parameter_counts()
     print(f"[{variant}] {counts['trainable']:,} trainable / {counts['total']:,} parameters; "
-          f"{sum(len(r) for r in batches.train_rows):,} training samples of {len(task_ids)} tasks")
+          f"{sum(len(r) for r in batches.train_rows):,} training samples of {len(demos)} tasks")
 
     def save():
         state = {"model": policy.state_dict(), "optim": opt.state_dict(), "step": step,
@@ -655,11 +650,7 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
                 ax.axis("off")
                 continue
             img, amb, t = ep["frames"][picks[j]]
-            ax.imshow(img)
-            ax.set_title(f"t={t}", fontsize=6, color="red" if amb else "black")
-            for spine in ax.spines.values():
-                spine.set_edgecolor("red" if amb else "0.7")
-                spine.set_linewidth(2.5 if amb else 0.5)
+            toy_env.draw_strip_cell(ax, img, amb, f"t={t}")
         axes[i][0].set_ylabel(f"{name}\n{'success' if ep['success'] else 'failure'}", fontsize=7)
     fig.suptitle(f"{toy_env.TASKS[task_id].name}, seed {seed}: every {every}th step "
                  "(red: ambiguity window)", fontsize=7)
