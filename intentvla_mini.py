@@ -126,6 +126,9 @@ class IntentVLAConfig:
     """d: width of the current-context tokens, the fused context and the DiT."""
     n_heads: int = 4
     """Attention heads everywhere (d_model and history_dim must be multiples)."""
+    context_keypoints: int = 16
+    """Keypoint tokens per frame in the current-context encoder: spatial-softmax positions of
+    this many feature maps at S/2 (0: patch tokens only; see CurrentContextEncoder)."""
     n_context_layers: int = 2
     """Transformer layers of the current-context encoder."""
     mlp_ratio: int = 2
@@ -204,6 +207,8 @@ class IntentVLAConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise _accepted(name, value, "an integer >= 1")
+        if not isinstance(self.context_keypoints, int) or self.context_keypoints < 0:
+            raise _accepted("context_keypoints", self.context_keypoints, "an integer >= 0")
         if not isinstance(self.n_action_steps, int) or not 1 <= self.n_action_steps <= self.chunk_size:
             raise _accepted("n_action_steps", self.n_action_steps,
                             f"an integer r with 1 <= r <= chunk_size H = {self.chunk_size}")
@@ -494,13 +499,30 @@ class CurrentContextEncoder(nn.Module):
     ``n_context_layers`` transformer layers mix them. The raw-history baselines feed extra past
     frames through the same stem as more image tokens (the paper's history-as-context
     baselines), each frame marked by a learned slot embedding.
-    Token order: [past frames' image tokens (oldest first), current image tokens, words, proprio].
+    Each frame also gives ``context_keypoints`` keypoint tokens (robomimic / diffusion_policy's
+    spatial-softmax readout): the softmax-weighted mean position of each of n feature maps at
+    S/2, embedded by a small MLP plus a keypoint id. Why: a pretrained VLM localises objects
+    out of the box, a small CNN from scratch does not; measured here (regressing agent and
+    block position from the image, 400 steps), the 6 x 6 patch tokens alone stayed at chance
+    (8 px block error), with keypoints at gain 1 the error fell to 1.3 px only after 600
+    steps, at gain 10 to 0.6 px by step 400; a policy without them missed most grasps.
+    Token order: [past frames' (image, keypoint) tokens (oldest first), current frame's, words,
+    proprio].
     """
+
+    KEYPOINT_GAIN = 10.0  # logit scale of the spatial softmax: sharp maps from the start
 
     def __init__(self, cfg: IntentVLAConfig, vocab_size: int, text_len: int, n_extra_frames: int = 0):
         super().__init__()
         d = cfg.d_model
         self.stem = conv_stem((3, 32, 48, d))  # S -> S/8: 48 px -> 6 x 6 = 36 image tokens
+        self.n_keypoints = cfg.context_keypoints
+        self.tokens_per_frame = (cfg.image_size // 8) ** 2 + self.n_keypoints
+        if self.n_keypoints:
+            self.keypoint_maps = nn.Conv2d(32, self.n_keypoints, 3, padding=1)  # at S/2
+            self.keypoints = SpatialSoftmax()
+            self.keypoint_mlp = nn.Sequential(nn.Linear(2, d), nn.GELU(), nn.Linear(d, d))
+            self.keypoint_id = _param(1, self.n_keypoints, d)
         self.image_pos = _param(1, (cfg.image_size // 8) ** 2, d)  # learned, on top of:
         self.register_buffer("image_sincos", sincos_2d(cfg.image_size // 8, d), persistent=False)
         self.frame_slot = _param(n_extra_frames + 1, 1, d)  # last slot = the current frame
@@ -518,7 +540,13 @@ class CurrentContextEncoder(nn.Module):
         b = image.shape[0]
         frames = image[:, None] if extra_images is None else torch.cat([extra_images, image[:, None]], 1)
         n_frames = frames.shape[1]
-        img = self.stem(frames.flatten(0, 1)).flatten(2).transpose(1, 2) + self.image_sincos + self.image_pos
+        x = frames.flatten(0, 1)
+        half = self.stem[1](self.stem[0](x))  # S/2 features, shared by the keypoint maps
+        img = self.stem[2:](half).flatten(2).transpose(1, 2) + self.image_sincos + self.image_pos
+        if self.n_keypoints:
+            logits = self.KEYPOINT_GAIN * self.keypoint_maps(half)
+            kp = self.keypoints(logits).view(len(x), 2, -1).transpose(1, 2)  # (B*frames, n, 2)
+            img = torch.cat([img, self.keypoint_mlp(kp) + self.keypoint_id], 1)
         img = (img.view(b, n_frames, -1, img.shape[-1]) + self.frame_slot[-n_frames:]).flatten(1, 2)
         words = self.word_emb(text_ids) + self.word_pos[:, : text_ids.shape[1]]
         x = torch.cat([img, words, self.proprio(proprio)[:, None]], 1)
@@ -1406,6 +1434,46 @@ def make_optimizer(params, lr: float, weight_decay: float = 0.0) -> torch.optim.
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
     except (RuntimeError, TypeError):
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+
+
+def pretrain_context_encoder(policy: "IntentVLAPolicy", frames, geometry, steps: int = 300,
+                             batch: int = 64, lr: float = 1e-3, seed: int = 0) -> dict:
+    """Teach q_psi where things are before the policy is trained (any variant).
+
+    Toy stand-in for the VLM's own pretraining: the paper fine-tunes Qwen3-VL, which already
+    localises objects; a small CNN from scratch does not, and a policy that cannot place the
+    block within two pixels fails at the grasp whatever its history tells it. So the context
+    encoder first regresses each single frame's geometry vector (agent, object, place centres;
+    no intent, no phase) from the mean of its image and keypoint tokens through a throw-away
+    linear head, for ``steps`` AdamW steps. Text is the default instruction, proprio is zero
+    (the image must carry the positions). Targets are standardised; the loss is MSE.
+    train_toy.py runs it once per run and starts every variant from the same weights.
+
+    Returns {"loss": [...], "seconds": wall time}."""
+    enc, cfg = policy.context_encoder, policy.config
+    device = policy.device
+    frames = prepare_images(frames, cfg.image_size, "frames").to(device)
+    geo = torch.as_tensor(np.asarray(geometry), dtype=torch.float32, device=device)
+    if geo.shape != (len(frames), cfg.geometry_dim) or not bool(torch.isfinite(geo).all()):
+        raise ValueError(f"geometry: got shape {tuple(geo.shape)}; accepted: finite ({len(frames)}, {cfg.geometry_dim})")
+    geo_n = (geo - geo.mean(0)) / geo.std(0).clamp_min(1e-3)
+    head = nn.Linear(cfg.d_model, cfg.geometry_dim).to(device)
+    n_image = enc.tokens_per_frame
+    gen = torch.Generator().manual_seed(seed)
+    opt = make_optimizer(list(enc.parameters()) + list(head.parameters()), lr)
+    text = policy.tokenize([policy.instruction]).expand(batch, -1)
+    proprio = torch.zeros(batch, cfg.proprio_dim, device=device)
+    out, t0 = {"loss": []}, time.time()
+    for _ in range(steps):
+        rows = torch.randint(len(frames), (batch,), generator=gen).to(device)
+        feats, _ = enc(frames[rows], text, proprio)
+        loss = F.mse_loss(head(feats[:, :n_image].mean(1)), geo_n[rows])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        out["loss"].append(loss.item())
+    out["seconds"] = time.time() - t0
+    return out
 
 
 def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step, frame_steps: int = 400,

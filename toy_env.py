@@ -53,13 +53,13 @@ PHYSICS_SUBSTEPS = 5  # pymunk steps per control step
 MAX_SPEED = 0.07  # table units the agent may move per control step
 AGENT_RADIUS = 0.12  # drawn ring radius of the gripper
 AGENT_RING_WIDTH = 0.035  # the ring is hollow, so a held object shows through it
-GRASP_RADIUS = AGENT_RADIUS - AGENT_RING_WIDTH  # closing with the object's centre in the ring
+GRASP_RADIUS = AGENT_RADIUS  # a closed gripper holds an object whose centre is under its ring
 BLOCK_HALF = 0.08  # half side of the square object
 PLACE_HALF = 0.17  # half side of a pad / grid / plate / skillet
 WALL_RADIUS = 0.03
 AGENT_LIMIT = 1.0 - WALL_RADIUS - BLOCK_HALF - 0.03  # targets are clipped to +-AGENT_LIMIT
 AT_TOL = 1e-3  # the expert counts as "at" a point closer than this
-REST_TOL = 0.09  # a released object rests on a place if it lies wholly inside it (Chebyshev)
+REST_TOL = PLACE_HALF  # a released object rests on a place if its centre lies on it (Chebyshev)
 DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
 CENTRE_RADIUS = 0.4 * MAX_SPEED  # OppositeGrid: 4-way alias here (carries hit the centre exactly)
 DEFAULT_IMAGE_SIZE = 48
@@ -323,7 +323,10 @@ class AliasedTableEnv(gym.Env):
         return self._observation(), float(success), bool(success), False, self._info()
 
     def _set_gripper(self, close: bool) -> None:
-        if close and not self.gripper_closed:
+        """Open or close. A closed gripper that holds nothing grasps the object as soon as the
+        object's centre is inside its ring (closing a step early is not fatal: the gripper
+        grasps on arrival); opening releases it."""
+        if close and self.joint is None:
             d = (self.obj.position - self.agent.position).length
             if d <= GRASP_RADIUS:
                 # Anchors at both centres: the joint pulls the object under the gripper.
@@ -449,16 +452,15 @@ class AliasedTableEnv(gym.Env):
         dests = self.intent_destinations()
         pos = np.array(self.agent.position)
         obj = np.array(self.obj.position)
-        holding, closed = self.holding, self.gripper_closed
+        holding = self.holding
         held_from = pos.copy() if holding else None
         for a in np.clip(actions, -1.0, 1.0):
             close = a[2] > 0
-            if close and not closed and not holding and np.hypot(*(obj - pos)) <= GRASP_RADIUS:
+            if close and not holding and np.hypot(*(obj - pos)) <= GRASP_RADIUS:
                 holding, held_from = True, pos.copy()
             elif not close and holding:
                 off = np.abs(dests - pos).max(axis=1)
                 return int(np.argmin(off)) if off.min() <= REST_TOL else -1
-            closed = close
             delta = np.clip(a[:2], -AGENT_LIMIT, AGENT_LIMIT) - pos
             dist = float(np.hypot(*delta))
             pos = pos + (delta * (MAX_SPEED / dist) if dist > MAX_SPEED else delta)

@@ -71,6 +71,9 @@ class TrainConfig:
                                       "instead of the expert's action (toy_env."
                                       "perturbed_action; the label stays the expert's), so "
                                       "that the policies see how to recover")
+    context_pretrain_steps: int = _field(300, "steps of the context encoder's geometry "
+                                              "pretraining, run once and shared by every "
+                                              "variant (0: none; see ivm.pretrain_context_encoder)")
     eval_every: int = _field(250, "steps between held-out loss measurements and checkpoints")
     eval_episodes: int = _field(50, "closed-loop evaluation episodes per task and policy")
     history_window: str = _field("last", "history window rule: " + ", ".join(ivm.WINDOW_RULES))
@@ -129,6 +132,9 @@ class TrainConfig:
                              "0 <= decay_start <= 1")
         if not 0.0 <= self.demo_perturb < 1.0:
             raise ValueError(f"demo_perturb={self.demo_perturb}; accepted: 0 <= p < 1")
+        if self.context_pretrain_steps < 0:
+            raise ValueError(f"context_pretrain_steps={self.context_pretrain_steps}; "
+                             "accepted: an integer >= 0")
         if self.eval_episodes < 0 or self.n_demos < 10:
             raise ValueError(f"eval_episodes={self.eval_episodes}, n_demos={self.n_demos}; "
                              "accepted: eval_episodes >= 0, n_demos >= 10")
@@ -322,6 +328,27 @@ def model_config(variant: str, cfg: TrainConfig) -> ivm.IntentVLAConfig:
         num_intents=max(s.num_intents for s in toy_env.TASKS.values()))
 
 
+_PRETRAINED_CONTEXT: dict[str, tuple[dict, float]] = {}
+
+
+def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, float]:
+    """q_psi's weights after geometry pretraining and its seconds, computed once per process
+    and run settings and then shared, so frame-only and IntentVLA-mini start from the same
+    perception. Runs on a forked RNG: it does not shift the training's random streams."""
+    key = json.dumps(training_fields(cfg), sort_keys=True)
+    if key not in _PRETRAINED_CONTEXT:
+        with torch.random.fork_rng():
+            torch.manual_seed(cfg.seed)
+            donor = ivm.IntentVLAPolicy(model_config("frame", cfg))
+            out = ivm.pretrain_context_encoder(donor, table["images"], table["geometry"],
+                                               steps=cfg.context_pretrain_steps, seed=cfg.seed)
+        _PRETRAINED_CONTEXT[key] = (donor.context_encoder.state_dict(), out["seconds"])
+        print(f"context encoder pretrained on geometry in {out['seconds']:.1f}s "
+              f"({cfg.context_pretrain_steps} steps, loss {out['loss'][0]:.3f} -> "
+              f"{np.mean(out['loss'][-20:]):.3f}); every variant starts from it")
+    return _PRETRAINED_CONTEXT[key]
+
+
 class MultiTaskBatches:
     """Balanced batches over the tasks: every batch holds batch_size / n_tasks rows of each
     task's training episodes (the last 10% of each task's episodes are held out)."""
@@ -399,7 +426,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     opt = ivm.make_optimizer(policy.parameters(), cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     log = {"step": [], "loss": [], "held_out_loss": [], "gate": [], "lr": [],
-           "pretrain_seconds": 0.0, "train_seconds": 0.0}
+           "pretrain_seconds": 0.0, "context_pretrain_seconds": 0.0, "train_seconds": 0.0}
     step = 0
     ckpt = load_checkpoint(ckpt_path) if cfg.resume and os.path.exists(ckpt_path) else None
     if ckpt is not None:
@@ -415,7 +442,13 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
         torch.set_rng_state(ckpt["torch_rng"])
         log, step = ckpt["log"], int(ckpt["step"])
         print(f"[{variant}] resumed from {ckpt_path} at step {step}")
-    elif policy.history_encoder is not None:
+    else:
+        if cfg.context_pretrain_steps:
+            weights, log["context_pretrain_seconds"] = pretrained_context_encoder(cfg, table)
+            own = policy.context_encoder.state_dict()  # raw variants: more frame slots
+            policy.context_encoder.load_state_dict(
+                {k: v for k, v in weights.items() if own[k].shape == v.shape}, strict=False)
+    if ckpt is None and policy.history_encoder is not None:
         t0 = time.time()
         ivm.pretrain_history_encoder(policy, table["images"], table["geometry"], table["episode"],
                                      table["step"], seed=cfg.seed)

@@ -18,7 +18,7 @@ torch.set_num_threads(2)
 INSTR = "push the block there and back"
 TINY = dict(image_size=16, history_image_size=8, d_model=32, history_dim=32, n_heads=2,
             n_context_layers=1, n_dit_layers=2, mlp_ratio=2, history_k=4, history_mix_layers=1,
-            chunk_size=4, n_action_steps=2, raw_k=2, raw_span=4, memory_length=3,
+            chunk_size=4, n_action_steps=2, raw_k=2, raw_span=4, memory_length=3, context_keypoints=3,
             instructions=(INSTR,))
 
 
@@ -139,12 +139,21 @@ def test_select_action_sees_the_training_history(variant, window):
 
 
 # ----------------------------------------------------------------------------- shapes and inputs
+def test_spatial_softmax_finds_a_peak():
+    maps = torch.full((1, 2, 5, 9), -30.0)
+    maps[0, 0, 4, 0] = 30.0  # bottom-left pixel: x = -1, y = +1 (rows grow downward)
+    maps[0, 1, 2, 4] = 30.0  # the centre
+    xy = M.SpatialSoftmax()(maps).view(2, 2).T  # (maps, [x, y])
+    torch.testing.assert_close(xy, torch.tensor([[-1.0, 1.0], [0.0, 0.0]]), atol=1e-4, rtol=0)
+
+
 @pytest.mark.parametrize("variant", M.VARIANTS)
 def test_shapes_every_variant(variant):
     policy, data, demos = build(variant)
     batch = data.batch(torch.arange(6))
     context, mask, proprio = policy.encode_context(batch)
-    n_ctx = 4 * (1 + (2 if variant in M.RAW_VARIANTS else 0)) + len(INSTR.split()) + 1
+    per_frame = 4 + 3  # (16 / 8)^2 patch tokens + 3 keypoint tokens
+    n_ctx = per_frame * (1 + (2 if variant in M.RAW_VARIANTS else 0)) + len(INSTR.split()) + 1
     n_ctx += 1 if variant in ("intent", "oracle") else 0
     assert context.shape == (6, n_ctx, 32) and mask is None and proprio.shape == (6, 3)
     loss = policy.compute_loss(batch)

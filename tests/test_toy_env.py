@@ -237,6 +237,27 @@ def test_chunk_intent_events():
     assert env.chunk_intent(np.stack([np.r_[b, 1.0]] * 3 + [np.r_[b, -1.0]])) == -1
 
 
+def test_a_gripper_closed_early_grasps_on_arrival_and_nothing_else():
+    env = toy_env.make_env("MoveBlockToOtherGrid").unwrapped
+    env.reset(seed=0)
+    obj = np.array(env.obj.position)
+    # park the open gripper 4 steps away from the object
+    start = obj + np.array([4 * toy_env.MAX_SPEED, 0.0])
+    while np.hypot(*(np.array(env.agent.position) - start)) > 1e-6:
+        env.step(np.r_[start, -1.0])
+    env.step(np.r_[start, 1.0])  # closing over nothing holds nothing
+    assert env.gripper_closed and not env.holding
+    # the chunk model and the env agree: heading on, closed, it grasps and carries
+    dest = env.intent_destinations()[env.current_intent()]
+    chunk = np.stack([np.r_[obj, 1.0]] * 5 + [np.r_[dest, 1.0]] * 3)
+    assert env.chunk_intent(chunk) == env.current_intent()
+    for a in chunk[:5]:
+        env.step(a)
+    assert env.holding
+    env.step(np.r_[obj, -1.0])  # opening releases
+    assert not env.holding and not env.gripper_closed
+
+
 def test_chunk_intent_at_the_four_way_centre_and_in_the_dwell():
     env = toy_env.make_env("MoveBlockToOppositeGrid").unwrapped
     env.reset(seed=1)

@@ -1,0 +1,89 @@
+"""What the aliasing allows: the success rate of an *uncommitted* expert on every task.
+
+The policy is the scripted expert, except that while it carries the object it re-draws its
+destination uniformly among the destinations the current frame leaves plausible at every
+decision (every ``--replan`` steps), as a frame-only policy that has learned the demos
+perfectly would. Plausible: a destination z such that the carried object lies on the straight
+line between z and another place (the expert carries along such lines both ways), so two on
+the two-place tasks, and two (a diagonal) or four (at the exact centre) on the 2x2 grid. In
+CookAndReturn's dwell the frame does not tell whether the item has cooked: there it draws
+"wait" or "take it back" at every decision. It prints, per task, the success rate with a
+Wilson 95% interval within the task's step limit, and the switch probability 1 - 1/M.
+
+    python benchmarks/aliasing_ceiling.py [--episodes 200] [--replan 4] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import toy_env  # noqa: E402
+from train_toy import wilson_interval  # noqa: E402
+
+ON_LINE_TOL = 1e-6 + toy_env.MAX_SPEED / 2  # how far off a place-to-place line still counts
+
+
+def plausible_destinations(env) -> np.ndarray:
+    """Intent destinations the current frame cannot rule out while the object is held."""
+    pos = np.array(env.obj.position)
+    dests, places = env.intent_destinations(), env.places
+    keep = []
+    for z, d in enumerate(dests):
+        for p in places:
+            seg = p - d
+            if np.allclose(seg, 0.0):
+                continue
+            u = np.clip(np.dot(pos - d, seg) / np.dot(seg, seg), 0.0, 1.0)
+            if np.hypot(*(d + u * seg - pos)) <= ON_LINE_TOL:
+                keep.append(z)
+                break
+    return np.array(keep if keep else range(len(dests)))
+
+
+def uncommitted_episode(task_id: str, seed: int, replan: int, rng: np.random.Generator) -> bool:
+    env = toy_env.make_env(task_id)
+    env.reset(seed=seed)
+    u = env.unwrapped
+    dest, waiting = None, False
+    for t in range(toy_env.TASKS[task_id].max_episode_steps):
+        expert = toy_env.expert_action(env)
+        decision = t % replan == 0
+        if u.holding:
+            if decision or dest is None:
+                dest = u.intent_destinations()[rng.choice(plausible_destinations(u))]
+            arrived = np.hypot(*(np.array(u.agent.position) - dest)) < toy_env.AT_TOL
+            action = np.r_[dest, -1.0 if arrived else 1.0]
+        else:
+            dest = None
+            in_dwell = u.task.name == "CookAndReturn" and u._on_skillet()
+            if in_dwell and decision:
+                waiting = bool(rng.integers(2))  # wait, or take it back now
+            action = np.r_[u.obj.position, -1.0 if waiting else 1.0] if in_dwell else expert
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return bool(info["is_success"])
+    return False
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=200, help="episodes per task")
+    parser.add_argument("--replan", type=int, default=4, help="steps between decisions (r)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes and draws")
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    print(f"uncommitted expert, r = {args.replan}, {args.episodes} held-out episodes per task")
+    print(f"{'task':26s} {'success':>8s} {'95% CI':>13s} {'1 - 1/M':>8s}")
+    for task_id, spec in toy_env.TASKS.items():
+        seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
+        wins = sum(uncommitted_episode(task_id, s, args.replan, rng) for s in seeds)
+        lo, hi = wilson_interval(wins, len(seeds))
+        print(f"{spec.name:26s} {wins / len(seeds):8.2f} {lo:6.2f}-{hi:4.2f} {1 - 1 / spec.num_intents:8.2f}")
+
+
+if __name__ == "__main__":
+    main()
