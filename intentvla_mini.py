@@ -13,6 +13,9 @@ What lives here
         X_s = (1 - s) eps + s tau, L_flow, p(s), Euler sampler        ``flow_interpolate``,
                                                                       ``flow_matching_loss``,
                                                                       ``sample_flow_time``, ``euler_sample``
+    * Hooks for full-size backbones: q_psi and g_phi are chosen by name from two registries
+      (``CONTEXT_ENCODER_REGISTRY``, ``HISTORY_ENCODER_REGISTRY``; protocols beside them), the
+      toys above being the default entries, checked against the model when it is built.
     * The baselines as variants of the same code path (``variant``): frame-only (Qwen3-VL-GR00T),
       raw past frames as extra image tokens (last 4 / 4 uniformly from the last 16), a
       MemoryVLA-style bank (``MemoryBank``, ``GatedMemoryReader``), and an oracle intent token.
@@ -29,6 +32,8 @@ What lives here
 What does not live here
     Training loops, closed-loop evaluation, ICC-L2 / P_switch analysis: ``train_toy.py``.
     The environments and demos: ``toy_env.py``.
+    The adapters over real backbones (Qwen3-VL, a timm ViT with registers, VGGT), an optional
+    extra: ``intentvla_backbones.py``.
 
 Where the toy departs from the paper (each is repeated beside its code)
     * No pretrained VLM: q_psi is a small conv stem + a few transformer layers over image,
@@ -56,7 +61,9 @@ Conventions
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -76,7 +83,8 @@ Tensor = torch.Tensor
 
 VARIANTS = ("frame", "raw_last", "raw_uniform", "memory", "intent", "oracle")
 RAW_VARIANTS = ("raw_last", "raw_uniform")
-HISTORY_ENCODERS = ("vggt_mini", "cnn")
+HISTORY_ENCODERS = ("vggt_mini", "cnn")  # the toy kinds of g_phi; every name: HISTORY_ENCODER_REGISTRY
+AUTOCAST_DTYPES = ("none", "bf16")
 WINDOW_RULES = ("last", "uniform", "stride", "current")
 HISTORY_ABLATIONS = ("none", "shuffle", "blank")  # evaluation-time: keep / permute / blank the history
 N_SPECIAL = 5  # tokens kept per history frame: 1 camera + 4 registers (as IntentVLA keeps from VGGT)
@@ -122,6 +130,12 @@ class IntentVLAConfig:
     n_action_steps: int = 4
     """r: actions executed from each chunk before replanning (1 <= r <= H)."""
     # --- current-context encoder q_psi and the shared width d
+    context_encoder: str = "toy"
+    """q_psi by its name in CONTEXT_ENCODER_REGISTRY: toy (CurrentContextEncoder) or qwen3_vl (extra)."""
+    context_encoder_kwargs: dict = dataclasses.field(default_factory=dict)
+    """Keyword arguments of the context encoder's factory (JSON; none for toy), e.g. model_name_or_path."""
+    freeze_context_encoder: bool = False
+    """Freeze q_psi; the paper trains its Qwen3-VL jointly with the policy (StarVLA's recipe)."""
     d_model: int = 64
     """d: width of the current-context tokens, the fused context and the DiT."""
     n_heads: int = 4
@@ -132,8 +146,11 @@ class IntentVLAConfig:
     """Hidden width of every feed-forward block, as a multiple of its input width."""
     # --- history encoder g_phi and its window h_t^K
     history_encoder: str = "vggt_mini"
-    """Kind of g_phi: vggt_mini (alternating frame-wise / global attention) or cnn (keypoints);
-    both learn the history equally fast once pretrained; vggt_mini is the paper's structure."""
+    """g_phi by its name in HISTORY_ENCODER_REGISTRY: the toys vggt_mini (alternating frame-wise /
+    global attention) or cnn (keypoints), which learn the history equally fast once pretrained
+    (vggt_mini is the paper's structure); or, with the extra, timm_vit_reg or vggt."""
+    history_encoder_kwargs: dict = dataclasses.field(default_factory=dict)
+    """Keyword arguments of the history encoder's factory (JSON; none for the toys)."""
     history_dim: int = 64
     """d_h: width of the history tokens U_t."""
     history_image_size: int = 24
@@ -186,13 +203,37 @@ class IntentVLAConfig:
     """beta of GR00T's Beta(alpha, beta) flow-time law."""
     flow_s_cap: float = 0.999
     """GR00T's noise_s: u is capped at it and s = (cap - u) / cap."""
+    # --- where it runs (the one place device and precision are chosen)
+    device: str = "cpu"
+    """torch device of the weights and batches: cpu | cuda | cuda:N; the policy moves there when built."""
+    autocast_dtype: str = "none"
+    """Mixed precision of every forward pass: none | bf16 (torch.autocast; trained weights stay
+    float32, frozen full-size backbones are loaded in bfloat16)."""
 
     def __post_init__(self):
         self.instructions = tuple(self.instructions)
         if self.variant not in VARIANTS:
             raise _accepted("variant", self.variant, VARIANTS)
-        if self.history_encoder not in HISTORY_ENCODERS:
-            raise _accepted("history_encoder", self.history_encoder, HISTORY_ENCODERS)
+        for field, registry in (("context_encoder", CONTEXT_ENCODER_REGISTRY),
+                                ("history_encoder", HISTORY_ENCODER_REGISTRY)):
+            if getattr(self, field) not in registry:
+                raise _accepted(field, getattr(self, field), f"a registered name {tuple(registry)}")
+            kwargs = getattr(self, field + "_kwargs")
+            try:
+                json.dumps(kwargs)
+                ok = isinstance(kwargs, dict) and all(isinstance(k, str) for k in kwargs)
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise _accepted(field + "_kwargs", kwargs, "a JSON object (dict with str keys and JSON values)")
+        if self.autocast_dtype not in AUTOCAST_DTYPES:
+            raise _accepted("autocast_dtype", self.autocast_dtype, AUTOCAST_DTYPES)
+        try:
+            if not isinstance(self.device, str):
+                raise TypeError
+            torch.device(self.device)
+        except (RuntimeError, TypeError):
+            raise _accepted("device", self.device, "a torch device string: cpu, cuda, cuda:N") from None
         if self.history_window not in WINDOW_RULES:
             raise _accepted("history_window", self.history_window, WINDOW_RULES)
         positive = ("proprio_dim", "action_dim", "geometry_dim", "num_intents", "chunk_size",
@@ -670,11 +711,107 @@ class CNNHistoryEncoder(HistoryEncoder):
         return self.norm(x)
 
 
-def build_history_encoder(cfg: IntentVLAConfig) -> HistoryEncoder:
-    kinds = {"vggt_mini": VGGTMiniEncoder, "cnn": CNNHistoryEncoder}
-    if cfg.history_encoder not in kinds:
-        raise _accepted("history_encoder", cfg.history_encoder, HISTORY_ENCODERS)
-    return kinds[cfg.history_encoder](cfg)
+# ============================================================================ encoder hooks
+# The toy q_psi and g_phi are entries of two registries (name -> factory), so that full-size
+# backbones plug in by name (config.context_encoder / history_encoder, their *_kwargs) without
+# touching the rest of the model. The adapters over real libraries live in
+# intentvla_backbones.py and need the optional extra (pip install -r requirements-backbones.txt).
+#
+# Context-encoder protocol (q_psi), what IntentVLAPolicy relies on:
+#     factory(cfg, n_extra_frames, **kwargs) -> nn.Module  (n_extra_frames > 0: raw_* variants)
+#     forward(image (B,3,S,S) float in [0,1], text_ids (B,T) long, proprio (B,P) normalised,
+#             extra_images (B,n_extra_frames,3,S,S) or None)
+#         -> F_t (B, N, d) with d = config.d_model, and its padding mask (B, N) bool (True =
+#            padding) or None. N is free.
+#     optional tokenize(texts: list[str]) -> (len(texts), T) long and vocab_size: int, when the
+#         encoder has its own tokenizer (instructions then reach it as its own token ids);
+#         without them the policy's word-level tokenizer over config.instructions is used.
+# History-encoder protocol (g_phi):
+#     factory(cfg, **kwargs) -> nn.Module
+#     forward(frames (B,K,3,S,S) float in [0,1], oldest first) -> U_t (B, 5K, d_h), per frame its
+#         camera token then its 4 register tokens, d_h = config.history_dim.
+#     optional per-frame split, encode_frames(frames (N,3,S,S)) -> (N, 5, d_h) and
+#         mix(tokens (B,K,5,d_h)) -> U_t (see HistoryEncoder): lets a frozen encoder run once per
+#         dataset frame (cached) and is needed by the memory variant and the geometry
+#         pretraining. Without it (vggt: its global attention makes every frame's tokens depend
+#         on the whole window) the encoder runs on the window's frames for every sample.
+# IntentVLAPolicy runs both once on a dummy input when built, so that a wrong width or token
+# count fails there with a message naming expected and got (``check_encoders``).
+CONTEXT_ENCODER_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
+HISTORY_ENCODER_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
+
+
+def _register(registry: dict, kind: str, name: str, factory: Callable | None, replace: bool):
+    def add(fn: Callable) -> Callable:
+        if not isinstance(name, str) or not name:
+            raise _accepted(f"{kind} name", name, "a non-empty string")
+        if name in registry and not replace:
+            raise ValueError(f"{kind} {name!r} is already registered (pass replace=True to override); "
+                             f"registered: {tuple(registry)}")
+        registry[name] = fn
+        return fn
+    return add if factory is None else add(factory)
+
+
+def register_context_encoder(name: str, factory: Callable | None = None, replace: bool = False):
+    """Add q_psi factory ``factory(cfg, n_extra_frames, **kwargs)`` under ``name`` (also a decorator)."""
+    return _register(CONTEXT_ENCODER_REGISTRY, "context encoder", name, factory, replace)
+
+
+def register_history_encoder(name: str, factory: Callable | None = None, replace: bool = False):
+    """Add g_phi factory ``factory(cfg, **kwargs)`` under ``name`` (also a decorator)."""
+    return _register(HISTORY_ENCODER_REGISTRY, "history encoder", name, factory, replace)
+
+
+def _lookup(registry: dict, field: str, name: str) -> Callable:
+    if name not in registry:
+        raise _accepted(field, name, f"a registered name {tuple(registry)}")
+    return registry[name]
+
+
+def build_context_encoder(cfg: IntentVLAConfig, n_extra_frames: int = 0) -> nn.Module:
+    """q_psi named by config.context_encoder, built with config.context_encoder_kwargs."""
+    factory = _lookup(CONTEXT_ENCODER_REGISTRY, "context_encoder", cfg.context_encoder)
+    return factory(cfg, n_extra_frames, **cfg.context_encoder_kwargs)
+
+
+def build_history_encoder(cfg: IntentVLAConfig) -> nn.Module:
+    """g_phi named by config.history_encoder, built with config.history_encoder_kwargs."""
+    factory = _lookup(HISTORY_ENCODER_REGISTRY, "history_encoder", cfg.history_encoder)
+    return factory(cfg, **cfg.history_encoder_kwargs)
+
+
+def is_per_frame(encoder: nn.Module) -> bool:
+    """True if g_phi has the per-frame split (encode_frames, mix) that caching relies on."""
+    return callable(getattr(encoder, "encode_frames", None)) and callable(getattr(encoder, "mix", None))
+
+
+def _toy(cls, field: str, with_extra: bool):
+    def factory(cfg, *args, **kwargs):
+        if kwargs:
+            raise _accepted(field, kwargs, f"{{}} for the toy {cls.__name__} (its sizes are config fields)")
+        if with_extra:
+            tok = WordTokenizer(cfg.instructions)
+            return cls(cfg, len(tok.vocab), tok.max_len, *args)
+        return cls(cfg, *args)
+    return factory
+
+
+def _adapter(class_name: str):
+    """A factory that imports intentvla_backbones (and through it the extra) only when called."""
+    def factory(cfg, *args, **kwargs):
+        import intentvla_backbones
+        return getattr(intentvla_backbones, class_name)(cfg, *args, **kwargs)
+    factory.__name__ = class_name
+    return factory
+
+
+register_context_encoder("toy", _toy(CurrentContextEncoder, "context_encoder_kwargs", True))
+register_context_encoder("qwen3_vl", _adapter("Qwen3VLContextEncoder"))
+register_history_encoder("vggt_mini", _toy(VGGTMiniEncoder, "history_encoder_kwargs", False))
+register_history_encoder("cnn", _toy(CNNHistoryEncoder, "history_encoder_kwargs", False))
+register_history_encoder("timm_vit_reg", _adapter("TimmViTRegHistoryEncoder"))
+register_history_encoder("vggt", _adapter("VGGTHistoryEncoder"))
 
 
 # ============================================================================ fusion
@@ -908,6 +1045,15 @@ def euler_sample(velocity_fn: Callable[[Tensor, Tensor], Tensor], x0: Tensor, n_
 
 
 # ============================================================================ the policy
+def _autocast(method: Callable) -> Callable:
+    """Run a policy method inside ``self.autocast()`` (config.autocast_dtype)."""
+    @functools.wraps(method)
+    def wrapped(self, *args, **kwargs):
+        with self.autocast():
+            return method(self, *args, **kwargs)
+    return wrapped
+
+
 class IntentVLAPolicy(nn.Module):
     """IntentVLA-mini and its baselines behind one LeRobot-style API.
 
@@ -917,7 +1063,7 @@ class IntentVLAPolicy(nn.Module):
       actions          (B,H,d_a) float, env units                    target chunk tau_t
       instruction_ids  (B,T) long, optional (default: config.instructions[0])
       history_tokens   (B,K',5,d_h) float: cached ``encode_history_frames`` of the window
-                       frames (intent, frozen encoder); or
+                       frames (intent, frozen encoder with the per-frame split); or
       history_images   (B,K',S,S,3) uint8 / (B,K',3,S,S) float: the window frames themselves
                        (raw_last, raw_uniform; intent with either encoder mode)
       memory_tokens    (B,L,5,d_h), memory_age (B,L) long, memory_mask (B,L) bool (True =
@@ -935,8 +1081,14 @@ class IntentVLAPolicy(nn.Module):
         self.tokenizer = WordTokenizer(cfg.instructions)
         window = cfg.variant_window()
         n_extra = window.n_frames if cfg.variant in RAW_VARIANTS else 0
-        self.context_encoder = CurrentContextEncoder(cfg, len(self.tokenizer.vocab), self.tokenizer.max_len, n_extra)
+        device = torch.device(cfg.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise _accepted("device", cfg.device, "cpu (torch.cuda.is_available() is False here)")
+        self.context_encoder = build_context_encoder(cfg, n_extra)
         self.history_encoder = build_history_encoder(cfg) if cfg.variant in ("intent", "memory") else None
+        if cfg.variant == "memory" and not is_per_frame(self.history_encoder):
+            raise _accepted("history_encoder", cfg.history_encoder, "one with per-frame tokens "
+                            "(encode_frames, mix) for the memory variant, whose bank holds them")
         if cfg.variant == "intent":
             self.history_projection = HistoryProjection(cfg.history_dim, cfg.d_model)
             self.fusion = GatedCrossAttentionFusion(cfg.d_model, cfg.n_heads, cfg.gate_init)
@@ -952,6 +1104,8 @@ class IntentVLAPolicy(nn.Module):
         self.instruction = cfg.instructions[0]
         self.history_ablation = "none"
         self.apply_history_freeze()
+        self.to(device)
+        self.check_encoders()
         self.reset()
 
     # ------------------------------------------------------------------ helpers
@@ -960,9 +1114,73 @@ class IntentVLAPolicy(nn.Module):
         return self.proprio_mean.device
 
     def apply_history_freeze(self) -> None:
-        """Freeze g_phi if the config says so (requires_grad off); a no-op otherwise."""
+        """Apply the config's freeze flags (requires_grad off): g_phi (freeze_history_encoder)
+        and q_psi (freeze_context_encoder)."""
         if self.history_encoder is not None:
             self.history_encoder.requires_grad_(not self.config.freeze_history_encoder)
+        self.context_encoder.requires_grad_(not self.config.freeze_context_encoder)
+
+    def train(self, mode: bool = True) -> "IntentVLAPolicy":
+        """As nn.Module.train, but frozen encoders stay in eval mode (no dropout or norm-statistic
+        updates inside a frozen backbone)."""
+        super().train(mode)
+        for enc, frozen in ((self.context_encoder, self.config.freeze_context_encoder),
+                            (self.history_encoder, self.config.freeze_history_encoder)):
+            if enc is not None and frozen:
+                enc.eval()
+        return self
+
+    def autocast(self):
+        """The mixed-precision context of every forward pass (config.autocast_dtype: none | bf16)."""
+        if self.config.autocast_dtype == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    @torch.no_grad()
+    def check_encoders(self) -> None:
+        """Run q_psi and g_phi once on a dummy input of batch 1 and check what they give against
+        what the rest of the model was built for (d_model, 5 tokens of width history_dim per
+        frame), so that a plugged encoder of the wrong size fails here, naming expected and got."""
+        cfg, dev = self.config, self.device
+        s, k_raw = cfg.image_size, cfg.variant_window().n_frames if cfg.variant in RAW_VARIANTS else 0
+        modes = {m: m.training for m in self.modules()}
+        self.eval()
+        try:
+            with self.autocast():
+                image = torch.zeros(1, 3, s, s, device=dev)
+                extra = torch.zeros(1, k_raw, 3, s, s, device=dev) if k_raw else None
+                out = self.context_encoder(image, self.tokenize([self.instruction]),
+                                           torch.zeros(1, cfg.proprio_dim, device=dev), extra)
+                feats, mask = out if isinstance(out, tuple) and len(out) == 2 else (out, None)
+                got = tuple(feats.shape) if isinstance(feats, Tensor) else type(out).__name__
+                if not isinstance(feats, Tensor) or feats.dim() != 3 or got[0] != 1 or got[2] != cfg.d_model:
+                    raise ValueError(f"context encoder {cfg.context_encoder!r}: F_t has shape {got}; "
+                                     f"expected (1, N, d_model = {cfg.d_model}) and a padding mask or None "
+                                     "(set d_model to its width, or make it project to d_model)")
+                if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool
+                                         or tuple(mask.shape) != got[:2]):
+                    raise ValueError(f"context encoder {cfg.context_encoder!r}: its padding mask is "
+                                     f"{tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__}"
+                                     f"{' ' + str(mask.dtype) if isinstance(mask, Tensor) else ''}; "
+                                     f"expected a bool tensor {got[:2]} (True = padding) or None")
+                enc = self.history_encoder
+                if enc is not None:
+                    k = cfg.encoder_window().n_frames
+                    want = (1, N_SPECIAL * k, cfg.history_dim)
+                    u = enc(torch.zeros(1, k, 3, s, s, device=dev))
+                    got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+                    if got != want:
+                        raise ValueError(f"history encoder {cfg.history_encoder!r}: U_t has shape {got} for "
+                                         f"K = {k} frames; expected (1, 5K, history_dim) = {want} "
+                                         "(1 camera + 4 register tokens per frame)")
+                    if is_per_frame(enc):
+                        got = tuple(enc.encode_frames(torch.zeros(k, 3, s, s, device=dev)).shape)
+                        if got != (k, N_SPECIAL, cfg.history_dim):
+                            raise ValueError(f"history encoder {cfg.history_encoder!r}: encode_frames gives "
+                                             f"{got} for {k} frames; expected {(k, N_SPECIAL, cfg.history_dim)}")
+        finally:
+            for m, mode in modes.items():
+                m.training = mode
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per top-level part and in total (frozen ones included)."""
@@ -972,8 +1190,21 @@ class IntentVLAPolicy(nn.Module):
         return counts
 
     def tokenize(self, texts: list[str]) -> Tensor:
-        """Instruction strings -> ids (len(texts), T)."""
+        """Instruction strings -> ids (len(texts), T): the context encoder's own tokenizer if it
+        has one, else the word-level tokenizer over config.instructions."""
+        if callable(getattr(self.context_encoder, "tokenize", None)):
+            return torch.as_tensor(self.context_encoder.tokenize(list(texts)), dtype=torch.long).to(self.device)
         return torch.tensor([self.tokenizer.encode(t) for t in texts], dtype=torch.long, device=self.device)
+
+    def vocab_size(self) -> int:
+        """Number of instruction token ids the context encoder accepts."""
+        return int(getattr(self.context_encoder, "vocab_size", len(self.tokenizer.vocab)))
+
+    def unknown_words(self, text: str) -> list[str]:
+        """Words of ``text`` the word-level tokenizer would map to <unk> ([] with an own tokenizer)."""
+        if callable(getattr(self.context_encoder, "tokenize", None)):
+            return []
+        return self.tokenizer.unknown_words(text)
 
     def prepare_images(self, images, name: str = "images", lead_dims: int = 1) -> Tensor:
         """uint8 (..., S, S, 3) -> float (..., 3, S, S) in [0, 1] on the policy's device (see
@@ -1033,15 +1264,26 @@ class IntentVLAPolicy(nn.Module):
         batch['history_tokens']. frames: uint8 (N,S,S,3) or float (N,3,S,S)."""
         if self.history_encoder is None:
             raise ValueError(f"variant={self.config.variant!r} has no history encoder; accepted: 'intent', 'memory'")
+        if not is_per_frame(self.history_encoder):
+            raise _accepted("history_encoder", self.config.history_encoder,
+                            "one with per-frame tokens (encode_frames, mix) to cache them")
         frames = self.prepare_images(frames, "frames")
-        return torch.cat([self.history_encoder.encode_frames(frames[i: i + batch_size])
-                          for i in range(0, len(frames), batch_size)])
+        with self.autocast():
+            return torch.cat([self.history_encoder.encode_frames(frames[i: i + batch_size]).float()
+                              for i in range(0, len(frames), batch_size)])
 
     def _history_u(self, batch: dict, b: int) -> Tensor:
         """U_t (B, 5K', d_h) from cached per-frame tokens or from the window frames."""
         cfg, enc = self.config, self.history_encoder
         k = cfg.variant_window().n_frames
         train_encoder = not cfg.freeze_history_encoder and torch.is_grad_enabled()
+        if not is_per_frame(enc):  # a whole-window encoder (vggt): runs on the frames themselves
+            if "history_images" not in batch:
+                raise ValueError(f"history_encoder={cfg.history_encoder!r} encodes whole windows; "
+                                 "accepted: batch['history_images'] (not cached history_tokens)")
+            frames = self._window_images(batch, b)
+            with torch.set_grad_enabled(train_encoder):
+                return enc(frames)
         if "history_tokens" in batch:
             if train_encoder:
                 raise ValueError("batch['history_tokens'] skips the per-frame stage, which "
@@ -1100,9 +1342,9 @@ class IntentVLAPolicy(nn.Module):
         proprio = self.normalize_proprio(self._vector(batch["proprio"], "proprio", (b, cfg.proprio_dim)))
         if "instruction_ids" in batch:
             text = torch.as_tensor(batch["instruction_ids"], dtype=torch.long, device=self.device)
-            if text.dim() != 2 or text.shape[0] != b or not 0 <= int(text.min()) <= int(text.max()) < len(self.tokenizer.vocab):
+            if text.dim() != 2 or text.shape[0] != b or not 0 <= int(text.min()) <= int(text.max()) < self.vocab_size():
                 raise ValueError(f"instruction_ids: got shape {tuple(text.shape)}; accepted: ({b}, T) "
-                                 f"ids in [0, {len(self.tokenizer.vocab)})")
+                                 f"ids in [0, {self.vocab_size()})")
         else:
             text = self.tokenize([self.instruction]).expand(b, -1)
         extra = self._window_images(batch, b) if cfg.variant in RAW_VARIANTS else None
@@ -1122,6 +1364,7 @@ class IntentVLAPolicy(nn.Module):
                 mask = F.pad(mask, (0, 1), value=False)
         return feats, mask, proprio
 
+    @_autocast
     def compute_loss(self, batch: dict) -> Tensor:
         """L_flow on one batch (keys in the class docstring): X_s = (1 - s) eps + s tau with
         s from ``sample_flow_time``, target tau - eps, in normalised action units."""
@@ -1135,9 +1378,10 @@ class IntentVLAPolicy(nn.Module):
         noise = torch.randn_like(actions)
         s = sample_flow_time(len(actions), cfg.flow_beta_alpha, cfg.flow_beta_beta, cfg.flow_s_cap, self.device)
         velocity = self.action_head(flow_interpolate(noise, actions, s), s, context, mask, proprio)
-        return flow_matching_loss(velocity, actions, noise)
+        return flow_matching_loss(velocity.float(), actions, noise)
 
     @torch.no_grad()
+    @_autocast
     def generate_chunks(self, batch: dict, n: int = 1) -> Tensor:
         """n independent chunks per batch row: (B, n, H, d_a) in env units, clipped to the
         action bounds [-1, 1]. The context is computed once and shared by the n samples."""
@@ -1149,7 +1393,7 @@ class IntentVLAPolicy(nn.Module):
         context, proprio = context.repeat_interleave(n, 0), proprio.repeat_interleave(n, 0)
         mask = None if mask is None else mask.repeat_interleave(n, 0)
         x0 = torch.randn(b * n, cfg.chunk_size, cfg.action_dim, device=self.device)
-        x = euler_sample(lambda x, s: self.action_head(x, s, context, mask, proprio), x0, cfg.num_inference_steps)
+        x = euler_sample(lambda x, s: self.action_head(x, s, context, mask, proprio).float(), x0, cfg.num_inference_steps)
         return self.unnormalize_actions(x).clamp(-1, 1).view(b, n, cfg.chunk_size, cfg.action_dim)
 
     # ------------------------------------------------------------------ rollout API
@@ -1188,8 +1432,9 @@ class IntentVLAPolicy(nn.Module):
                  "instruction": obs.get("instruction", self.instruction), "intent": obs.get("intent")}
         if self.config.variant == "oracle" and frame["intent"] is None:
             raise ValueError("the oracle variant needs obs['intent'] (the true intent id)")
-        if self.history_encoder is not None:  # once per frame, reused by every later window
-            frame["tokens"] = self.history_encoder.encode_frames(frame["image"][None])[0]
+        if self.history_encoder is not None and is_per_frame(self.history_encoder):
+            with self.autocast():  # once per frame, reused by every later window
+                frame["tokens"] = self.history_encoder.encode_frames(frame["image"][None])[0].float()
         return frame
 
     def _inference_batch(self, frame: dict) -> dict:
@@ -1204,7 +1449,7 @@ class IntentVLAPolicy(nn.Module):
                 frames = [frames[i] for i in torch.randperm(len(frames)).tolist()]
             elif ablation == "blank":
                 frames = [frame] * len(frames)
-            if cfg.variant == "intent":
+            if cfg.variant == "intent" and "tokens" in frame:
                 batch["history_tokens"] = torch.stack([f["tokens"] for f in frames])[None]
             else:
                 batch["history_images"] = torch.stack([f["image"] for f in frames])[None]
@@ -1263,9 +1508,10 @@ class IntentVLAPolicy(nn.Module):
         atomic_write(os.path.join(directory, WEIGHTS_FILE), lambda f: torch.save(state, f))
 
     @classmethod
-    def from_pretrained(cls, directory) -> "IntentVLAPolicy":
-        """Load what save_pretrained wrote. Never unpickles code (weights_only=True); an
-        unreadable, truncated or mismatched file raises ValueError naming the file."""
+    def from_pretrained(cls, directory, device: str | None = None) -> "IntentVLAPolicy":
+        """Load what save_pretrained wrote (on ``device`` if given, else config.device). Never
+        unpickles code (weights_only=True); an unreadable, truncated or mismatched file raises
+        ValueError naming the file."""
         directory = os.fspath(directory)
         paths = {name: os.path.join(directory, name) for name in (CONFIG_FILE, NORM_FILE, WEIGHTS_FILE)}
         for path in paths.values():
@@ -1276,6 +1522,8 @@ class IntentVLAPolicy(nn.Module):
             config = IntentVLAConfig.from_dict(_read_json(paths[CONFIG_FILE]))
         except (ValueError, TypeError) as err:
             raise ValueError(f"{paths[CONFIG_FILE]}: not a valid config ({err})") from err
+        if device is not None:
+            config = dataclasses.replace(config, device=device)
         policy = cls(config)
         try:
             policy.set_normalization(_read_json(paths[NORM_FILE]))
@@ -1350,7 +1598,7 @@ class DemoData:
         self.step = np.asarray(_field(demos, "step")).reshape(-1)
         self.intent = torch.as_tensor(np.asarray(_field(demos, "intent")), dtype=torch.long)
         instruction = str(_field(demos, "instruction"))
-        unknown = policy.tokenizer.unknown_words(instruction)
+        unknown = policy.unknown_words(instruction)
         if unknown:
             raise ValueError(f"demos['instruction']={instruction!r} has words {unknown} outside the "
                              f"vocabulary; accepted: words of config.instructions {list(cfg.instructions)}")
@@ -1364,7 +1612,7 @@ class DemoData:
     def refresh_history_cache(self) -> None:
         """(Re)compute the cached per-frame history tokens and memory banks (frozen encoders)."""
         enc = self.policy.history_encoder
-        if enc is None or not self.config.freeze_history_encoder:
+        if enc is None or not self.config.freeze_history_encoder or not is_per_frame(enc):
             return
         if int(enc.pretrain_steps) == 0:
             warnings.warn("the history encoder is frozen but was never pretrained; "

@@ -85,6 +85,21 @@ class TrainConfig:
     resume: bool = _field(False, "continue from the checkpoints in --out")
     eval_only: bool = _field(False, "skip training; evaluate the policies saved in --out")
     threads: int = _field(0, "torch threads (0: all cores)")
+    context_encoder: str = _field("toy", "current-context encoder q_psi by registry name: "
+                                         + ", ".join(ivm.CONTEXT_ENCODER_REGISTRY))
+    context_encoder_kwargs: str = _field("{}", "keyword arguments of the context encoder, as a "
+                                               "JSON object, e.g. '{\"model_name_or_path\": "
+                                               "\"Qwen/Qwen3-VL-4B-Instruct\"}'")
+    freeze_context_encoder: bool = _field(False, "freeze q_psi (the paper trains it jointly)")
+    history_encoder: str = _field("vggt_mini", "history encoder g_phi by registry name: "
+                                               + ", ".join(ivm.HISTORY_ENCODER_REGISTRY))
+    history_encoder_kwargs: str = _field("{}", "keyword arguments of the history encoder, as a "
+                                               "JSON object")
+    history_dim: int = _field(64, "d_h, width of the history tokens: the plugged history "
+                                  "encoder's (384 for timm's ViT-S/14, 2048 for VGGT-1B)")
+    device: str = _field("cpu", "torch device of the policies: cpu, cuda, cuda:N")
+    autocast_dtype: str = _field("none", "mixed precision of the forward passes: "
+                                         + ", ".join(ivm.AUTOCAST_DTYPES))
     figures: bool = _field(True, "write figures (success bars, loss curves, rollout strips)")
 
     def task_ids(self) -> list[str]:
@@ -110,6 +125,16 @@ class TrainConfig:
             raise ValueError("--policies is empty; accepted: " + ", ".join(ivm.VARIANTS))
         return names
 
+    def encoder_kwargs(self, name: str) -> dict:
+        """--context-encoder-kwargs / --history-encoder-kwargs parsed (a JSON object)."""
+        try:
+            value = json.loads(getattr(self, name))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{name}={getattr(self, name)!r}: not JSON ({err}); accepted: a JSON object") from None
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}={getattr(self, name)!r}; accepted: a JSON object")
+        return value
+
     def validate(self) -> None:
         self.task_ids()
         self.variants()
@@ -129,6 +154,8 @@ class TrainConfig:
                              "0 <= decay_start <= 1")
         if not 0.0 <= self.demo_perturb < 1.0:
             raise ValueError(f"demo_perturb={self.demo_perturb}; accepted: 0 <= p < 1")
+        for variant in self.variants():  # the model settings (encoder names, kwargs, device)
+            model_config(variant, self)
         if self.eval_episodes < 0 or self.n_demos < 10:
             raise ValueError(f"eval_episodes={self.eval_episodes}, n_demos={self.n_demos}; "
                              "accepted: eval_episodes >= 0, n_demos >= 10")
@@ -319,7 +346,12 @@ def model_config(variant: str, cfg: TrainConfig) -> ivm.IntentVLAConfig:
         history_k=cfg.history_k, history_window=cfg.history_window,
         history_span=max(16, cfg.history_k),
         instructions=tuple(s.instruction for s in toy_env.TASKS.values()),
-        num_intents=max(s.num_intents for s in toy_env.TASKS.values()))
+        num_intents=max(s.num_intents for s in toy_env.TASKS.values()),
+        context_encoder=cfg.context_encoder, history_encoder=cfg.history_encoder, history_dim=cfg.history_dim,
+        context_encoder_kwargs=cfg.encoder_kwargs("context_encoder_kwargs"),
+        history_encoder_kwargs=cfg.encoder_kwargs("history_encoder_kwargs"),
+        freeze_context_encoder=cfg.freeze_context_encoder, device=cfg.device,
+        autocast_dtype=cfg.autocast_dtype)
 
 
 class MultiTaskBatches:
@@ -357,7 +389,7 @@ def _cat_batches(parts: list[dict]) -> dict:
 def training_fields(cfg: TrainConfig) -> dict:
     """The settings a checkpoint depends on (a resume must use the same ones)."""
     skip = {"resume", "eval_only", "out", "threads", "figures", "eval_episodes",
-            "history_ablation", "model_samples"}
+            "history_ablation", "model_samples", "device"}
     return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
 
 
@@ -415,7 +447,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
         torch.set_rng_state(ckpt["torch_rng"])
         log, step = ckpt["log"], int(ckpt["step"])
         print(f"[{variant}] resumed from {ckpt_path} at step {step}")
-    elif policy.history_encoder is not None:
+    elif isinstance(policy.history_encoder, ivm.HistoryEncoder):  # vggt comes pretrained
         t0 = time.time()
         ivm.pretrain_history_encoder(policy, table["images"], table["geometry"], table["episode"],
                                      table["step"], seed=cfg.seed)

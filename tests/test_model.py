@@ -75,7 +75,7 @@ def build(variant, demos=None, **kw):
 # ----------------------------------------------------------------------------- config checks
 @pytest.mark.parametrize("kw, pattern", [
     (dict(variant="transformer"), r"variant='transformer'; accepted: \('frame'"),
-    (dict(history_encoder="resnet"), r"history_encoder='resnet'; accepted: \('vggt_mini', 'cnn'\)"),
+    (dict(history_encoder="resnet"), r"history_encoder='resnet'; accepted: a registered name \('vggt_mini', 'cnn', "),
     (dict(history_window="random"), r"history_window='random'; accepted: \('last', 'uniform'"),
     (dict(history_k=0), r"history_k=0; accepted: an integer >= 1"),
     (dict(n_action_steps=9, chunk_size=8), r"n_action_steps=9; accepted: .*1 <= r <= chunk_size H = 8"),
