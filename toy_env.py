@@ -92,10 +92,10 @@ class TaskSpec:
 TASKS: dict[str, TaskSpec] = {}
 STEP_LIMIT_NOTE = """The paper sets each step limit to twice the training horizon. Here an
 uncommitted policy (one that, while carrying, re-draws its destination uniformly among the
-plausible ones every 4 steps and otherwise acts like the expert) then still finishes by
-random walk in 13-58% of episodes; with 1.5 x the longest expert episode it finishes in 3-42%
-(200 episodes per task, measured when the limits were set), while the expert needs at most
-2/3 of the limit."""
+plausible ones every 4 steps and otherwise acts like the expert) then still finished by
+random walk in 13-58% of episodes; with 1.5 x the longest expert episode it finishes in 2-34%
+(benchmarks/aliasing_ceiling.py: 12%, 2%, 34%, 12% of 200 held-out episodes per task, in
+TASKS order), while the expert needs at most 2/3 of the limit."""
 
 
 def _register_spec(spec: TaskSpec) -> None:

@@ -55,7 +55,7 @@ class TrainConfig:
                                    "MoveBlockOutAndBack + MoveBlockToOtherGrid (one per family)")
     policies: str = _field("frame,intent", "model variants to train, comma-separated: "
                                            + ", ".join(ivm.VARIANTS))
-    steps: int = _field(1500, "optimiser steps per policy (one multi-task policy per variant)")
+    steps: int = _field(1000, "optimiser steps per policy (one multi-task policy per variant)")
     minutes: float = _field(0.0, "wall-time budget per policy in minutes; training stops at "
                                  "whichever of --steps and --minutes comes first (0: no budget)")
     batch_size: int = _field(64, "samples per step, split evenly over the tasks")
@@ -88,6 +88,21 @@ class TrainConfig:
     resume: bool = _field(False, "continue from the checkpoints in --out")
     eval_only: bool = _field(False, "skip training; evaluate the policies saved in --out")
     threads: int = _field(0, "torch threads (0: all cores)")
+    context_encoder: str = _field("toy", "current-context encoder q_psi by registry name: "
+                                         + ", ".join(ivm.CONTEXT_ENCODER_REGISTRY))
+    context_encoder_kwargs: str = _field("{}", "keyword arguments of the context encoder, as a "
+                                               "JSON object, e.g. '{\"model_name_or_path\": "
+                                               "\"Qwen/Qwen3-VL-4B-Instruct\"}'")
+    freeze_context_encoder: bool = _field(False, "freeze q_psi (the paper trains it jointly)")
+    history_encoder: str = _field("vggt_mini", "history encoder g_phi by registry name: "
+                                               + ", ".join(ivm.HISTORY_ENCODER_REGISTRY))
+    history_encoder_kwargs: str = _field("{}", "keyword arguments of the history encoder, as a "
+                                               "JSON object")
+    history_dim: int = _field(64, "d_h, width of the history tokens: the plugged history "
+                                  "encoder's (384 for timm's ViT-S/14, 2048 for VGGT-1B)")
+    device: str = _field("cpu", "torch device of the policies: cpu, cuda, cuda:N")
+    autocast_dtype: str = _field("none", "mixed precision of the forward passes: "
+                                         + ", ".join(ivm.AUTOCAST_DTYPES))
     figures: bool = _field(True, "write figures (success bars, loss curves, rollout strips)")
 
     def task_ids(self) -> list[str]:
@@ -113,6 +128,16 @@ class TrainConfig:
             raise ValueError("--policies is empty; accepted: " + ", ".join(ivm.VARIANTS))
         return names
 
+    def encoder_kwargs(self, name: str) -> dict:
+        """--context-encoder-kwargs / --history-encoder-kwargs parsed (a JSON object)."""
+        try:
+            value = json.loads(getattr(self, name))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{name}={getattr(self, name)!r}: not JSON ({err}); accepted: a JSON object") from None
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}={getattr(self, name)!r}; accepted: a JSON object")
+        return value
+
     def validate(self) -> None:
         self.task_ids()
         self.variants()
@@ -135,6 +160,8 @@ class TrainConfig:
         if self.context_pretrain_steps < 0:
             raise ValueError(f"context_pretrain_steps={self.context_pretrain_steps}; "
                              "accepted: an integer >= 0")
+        for variant in self.variants():  # the model settings (encoder names, kwargs, device)
+            model_config(variant, self)
         if self.eval_episodes < 0 or self.n_demos < 10:
             raise ValueError(f"eval_episodes={self.eval_episodes}, n_demos={self.n_demos}; "
                              "accepted: eval_episodes >= 0, n_demos >= 10")
@@ -325,7 +352,12 @@ def model_config(variant: str, cfg: TrainConfig) -> ivm.IntentVLAConfig:
         history_k=cfg.history_k, history_window=cfg.history_window,
         history_span=max(16, cfg.history_k),
         instructions=tuple(s.instruction for s in toy_env.TASKS.values()),
-        num_intents=max(s.num_intents for s in toy_env.TASKS.values()))
+        num_intents=max(s.num_intents for s in toy_env.TASKS.values()),
+        context_encoder=cfg.context_encoder, history_encoder=cfg.history_encoder, history_dim=cfg.history_dim,
+        context_encoder_kwargs=cfg.encoder_kwargs("context_encoder_kwargs"),
+        history_encoder_kwargs=cfg.encoder_kwargs("history_encoder_kwargs"),
+        freeze_context_encoder=cfg.freeze_context_encoder, device=cfg.device,
+        autocast_dtype=cfg.autocast_dtype)
 
 
 _PRETRAINED_CONTEXT: dict[str, tuple[dict, float]] = {}
@@ -384,7 +416,7 @@ def _cat_batches(parts: list[dict]) -> dict:
 def training_fields(cfg: TrainConfig) -> dict:
     """The settings a checkpoint depends on (a resume must use the same ones)."""
     skip = {"resume", "eval_only", "out", "threads", "figures", "eval_episodes",
-            "history_ablation", "model_samples"}
+            "history_ablation", "model_samples", "device"}
     return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
 
 
@@ -443,12 +475,12 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
         log, step = ckpt["log"], int(ckpt["step"])
         print(f"[{variant}] resumed from {ckpt_path} at step {step}")
     else:
-        if cfg.context_pretrain_steps:
+        if cfg.context_pretrain_steps and isinstance(policy.context_encoder, ivm.CurrentContextEncoder):
             weights, log["context_pretrain_seconds"] = pretrained_context_encoder(cfg, table)
             own = policy.context_encoder.state_dict()  # raw variants: more frame slots
             policy.context_encoder.load_state_dict(
                 {k: v for k, v in weights.items() if own[k].shape == v.shape}, strict=False)
-    if ckpt is None and policy.history_encoder is not None:
+    if ckpt is None and isinstance(policy.history_encoder, ivm.HistoryEncoder):  # vggt: pretrained
         t0 = time.time()
         ivm.pretrain_history_encoder(policy, table["images"], table["geometry"], table["episode"],
                                      table["step"], seed=cfg.seed)

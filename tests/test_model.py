@@ -75,7 +75,7 @@ def build(variant, demos=None, **kw):
 # ----------------------------------------------------------------------------- config checks
 @pytest.mark.parametrize("kw, pattern", [
     (dict(variant="transformer"), r"variant='transformer'; accepted: \('frame'"),
-    (dict(history_encoder="resnet"), r"history_encoder='resnet'; accepted: \('vggt_mini', 'cnn'\)"),
+    (dict(history_encoder="resnet"), r"history_encoder='resnet'; accepted: a registered name \('vggt_mini', 'cnn', "),
     (dict(history_window="random"), r"history_window='random'; accepted: \('last', 'uniform'"),
     (dict(history_k=0), r"history_k=0; accepted: an integer >= 1"),
     (dict(n_action_steps=9, chunk_size=8), r"n_action_steps=9; accepted: .*1 <= r <= chunk_size H = 8"),
@@ -168,11 +168,11 @@ def test_shapes_every_variant(variant):
 
 
 @pytest.mark.parametrize("kw, n_ctx", [
-    (dict(use_intent_token=False), 4 + 6 + 1),  # fusion only: no e_t token
-    (dict(history_window="current"), 4 + 6 + 1 + 1),  # history encoder on o_t only
-    (dict(history_window="uniform", history_k=2, history_span=4), 12),
-    (dict(history_include_current=True, history_encoder="cnn"), 12),
-    (dict(freeze_history_encoder=False), 12),  # jointly trained: fed raw window frames
+    (dict(use_intent_token=False), 7 + 6 + 1),  # 4 patch + 3 keypoint, words, proprio; no e_t
+    (dict(history_window="current"), 7 + 6 + 1 + 1),  # history encoder on o_t only
+    (dict(history_window="uniform", history_k=2, history_span=4), 15),
+    (dict(history_include_current=True, history_encoder="cnn"), 15),
+    (dict(freeze_history_encoder=False), 15),  # jointly trained: fed raw window frames
 ])
 def test_intent_ablations_run(kw, n_ctx):
     policy, data, demos = build("intent", **kw)

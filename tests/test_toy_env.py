@@ -234,7 +234,7 @@ def test_chunk_intent_events():
     to_b = [np.r_[b, 1.0]] * 30 + [np.r_[b, -1.0]] + [np.r_[a, 1.0]] * 3
     assert env.chunk_intent(np.stack(to_b)) == 0
     # releasing mid-way puts the block on no destination
-    assert env.chunk_intent(np.stack([np.r_[b, 1.0]] * 3 + [np.r_[b, -1.0]])) == -1
+    assert env.chunk_intent(np.stack([np.r_[b, 1.0]] * 7 + [np.r_[b, -1.0]])) == -1
 
 
 def test_a_gripper_closed_early_grasps_on_arrival_and_nothing_else():

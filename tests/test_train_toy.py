@@ -18,7 +18,7 @@ RESULT_KEYS = {"policy", "task", "success_rate", "success_ci", "n_episodes", "ic
 def tiny(tmp_path, **kw):
     base = dict(tasks="MoveBlockToOtherGrid", policies="frame,intent", steps=6, eval_every=3,
                 n_demos=10, eval_episodes=2, batch_size=8, warmup_steps=2,
-                model_samples=4, out=str(tmp_path / "run"), figures=False)
+                model_samples=4, context_pretrain_steps=5, out=str(tmp_path / "run"), figures=False)
     base.update(kw)
     return tt.TrainConfig(**base)
 
