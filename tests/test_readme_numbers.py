@@ -13,10 +13,10 @@ import train_toy as tt
 
 # README "Results of the default run" (seed 0): success and model P_switch per (policy, task).
 README = {
-    ("frame", "MoveBlockOutAndBack"): dict(success_rate=None, p_switch_model=None),
-    ("frame", "MoveBlockToOtherGrid"): dict(success_rate=None, p_switch_model=None),
-    ("intent", "MoveBlockOutAndBack"): dict(success_rate=None, p_switch_model=None),
-    ("intent", "MoveBlockToOtherGrid"): dict(success_rate=None, p_switch_model=None),
+    ("frame", "MoveBlockOutAndBack"): dict(success_rate=0.06, p_switch_model=0.45),
+    ("frame", "MoveBlockToOtherGrid"): dict(success_rate=0.36, p_switch_model=0.44),
+    ("intent", "MoveBlockOutAndBack"): dict(success_rate=0.66, p_switch_model=0.13),
+    ("intent", "MoveBlockToOtherGrid"): dict(success_rate=0.92, p_switch_model=0.00),
 }
 TOLERANCE = dict(success_rate=0.15, p_switch_model=0.1)
 
