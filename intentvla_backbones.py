@@ -263,12 +263,7 @@ class TimmViTRegHistoryEncoder(ivm.HistoryEncoder):
         x = x.to(next(self.vit.parameters()).dtype)  # bf16 weights when frozen under bf16
         return self.vit.forward_features(x)[:, : ivm.N_SPECIAL].float()
 
-    def mix(self, tokens: Tensor) -> Tensor:
-        b, k, n, d = tokens.shape
-        x = (tokens + self.token_type[0] + self.frame_pos[:k]).reshape(b, k * n, d)
-        for blk in self.blocks:
-            x = blk(x)
-        return self.norm(x)
+    mix = ivm.CNNHistoryEncoder.mix  # the toy cnn encoder's temporal mixing, same attributes
 
 
 # ============================================================================ g_phi: VGGT
