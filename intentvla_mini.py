@@ -1392,6 +1392,20 @@ class IntentVLAPolicy(nn.Module):
                 mask = F.pad(mask, (0, 1), value=False)
         return feats, mask, proprio
 
+    def draw_flow(self, n_rows: int) -> dict:
+        """The random part of L_flow for n_rows samples: noise eps ~ N(0, I) and flow times s
+        (flow_repeats of each per row), from the global torch RNG in compute_loss's order."""
+        cfg = self.config
+        n = n_rows * cfg.flow_repeats
+        noise = torch.randn(n, cfg.chunk_size, cfg.action_dim, device=self.device)
+        s = sample_flow_time(n, cfg.flow_beta_alpha, cfg.flow_beta_beta, cfg.flow_s_cap, self.device)
+        return {"flow_noise": noise, "flow_time": s}
+
+    def forward(self, batch: dict) -> Tensor:
+        """The module's forward is the training loss, so that DistributedDataParallel, which
+        synchronises gradients through forward, can wrap the policy (train_toy under torchrun)."""
+        return self.compute_loss(batch)
+
     @_autocast
     def compute_loss(self, batch: dict) -> Tensor:
         """L_flow on one batch (keys in the class docstring): X_s = (1 - s) eps + s tau with
@@ -1403,8 +1417,13 @@ class IntentVLAPolicy(nn.Module):
         if cfg.flow_repeats > 1:  # StarVLA's repeated diffusion steps: more (eps, s) per context
             context, proprio, actions = (x.repeat_interleave(cfg.flow_repeats, 0) for x in (context, proprio, actions))
             mask = None if mask is None else mask.repeat_interleave(cfg.flow_repeats, 0)
-        noise = torch.randn_like(actions)
-        s = sample_flow_time(len(actions), cfg.flow_beta_alpha, cfg.flow_beta_beta, cfg.flow_s_cap, self.device)
+        if "flow_noise" in batch:  # drawn by the caller (draw_flow), e.g. once for all DDP ranks
+            noise, s = batch["flow_noise"].to(actions), batch["flow_time"].to(actions)
+            if noise.shape != actions.shape or s.shape != actions.shape[:1]:
+                raise ValueError(f"flow_noise {tuple(noise.shape)}, flow_time {tuple(s.shape)}; accepted: "
+                                 f"{tuple(actions.shape)} and ({len(actions)},) (rows x flow_repeats)")
+        else:
+            noise, s = self.draw_flow(b).values()
         velocity = self.action_head(flow_interpolate(noise, actions, s), s, context, mask, proprio)
         return flow_matching_loss(velocity.float(), actions, noise)
 

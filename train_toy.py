@@ -32,6 +32,7 @@ from typing import Iterable
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 import intentvla_mini as ivm
 import toy_env
@@ -249,6 +250,18 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 # ----------------------------------------------------------------------------- small utilities
+def distributed() -> tuple[int, int]:
+    """(rank, world size). Under ``torchrun --nproc-per-node N train_toy.py ...`` this joins
+    the process group (gloo: CPU processes; the backend PyTorch picks for cuda otherwise) once;
+    a plain run is (0, 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group("gloo" if not torch.cuda.is_available() else None)
+    return dist.get_rank(), world
+
+
 def seed_everything(seed: int) -> None:
     """One seeding block for python, numpy and torch (envs are seeded per episode)."""
     random.seed(seed)
@@ -451,6 +464,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     ``interrupt_at`` simulates a Ctrl-C at that step (for the resume test)."""
     run_dir = os.path.join(cfg.out, variant)
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    rank, world = distributed()
     seed_everything(cfg.seed)
     table = concat_demos(demos)
     policy = ivm.IntentVLAPolicy(model_config(variant, cfg))
@@ -493,13 +507,27 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     print(f"[{variant}] {counts['trainable']:,} trainable / {counts['total']:,} parameters; "
           f"{sum(len(r) for r in batches.train_rows):,} training samples of {len(demos)} tasks")
 
+    # Data-parallel under torchrun: every rank builds the same policy (same seed, same
+    # pretraining), draws the same global batch and trains on its strided share; DDP averages
+    # the gradients, so a step is one step on the global batch. Rank 0 alone writes and logs.
+    model = policy
+    if world > 1:
+        if (batches.per_task * len(demos)) % world:
+            raise ValueError(f"batch_size={cfg.batch_size}: {batches.per_task * len(demos)} rows "
+                             f"per step; accepted: a multiple of the {world} processes")
+        if policy.config.flow_repeats != 1:
+            raise ValueError(f"flow_repeats={policy.config.flow_repeats}; accepted: 1 under torchrun")
+        model = torch.nn.parallel.DistributedDataParallel(policy)
+
     def save():
+        if rank:
+            return
         state = {"model": policy.state_dict(), "optim": opt.state_dict(), "step": step,
                  "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "log": log,
                  "train_config": json.dumps(training_fields(cfg))}
         atomic_torch_save(state, ckpt_path)
 
-    bar = ProgressBar(cfg.steps, f"[{variant}]")
+    bar = ProgressBar(cfg.steps, f"[{variant}]") if rank == 0 else None
     t_start = time.time() - log["train_seconds"]
     budget = cfg.minutes * 60.0
     policy.train()
@@ -514,9 +542,17 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
             progress = max(step / cfg.steps, elapsed / budget if budget else 0.0)
             for group in opt.param_groups:
                 group["lr"] = cfg.lr * lr_factor(progress, step, cfg)
-            loss = policy.compute_loss(batches.sample(gen))
+            batch = batches.sample(gen)
+            if world > 1:  # one global batch and one draw of flow noise, a strided share each
+                batch.update(policy.draw_flow(len(batch["actions"])))
+                batch = {k: v[rank::world] for k, v in batch.items()}
+            loss = model(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            if world > 1:  # log the global batch's loss, not this rank's share
+                loss = loss.detach().clone()
+                dist.all_reduce(loss)
+                loss /= world
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
             opt.step()
             step += 1
@@ -524,12 +560,12 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 log["step"].append(step)
                 log["loss"].append(loss.item())
-                log["held_out_loss"].append(held_out_loss(policy, held))
+                log["held_out_loss"].append(held_out_loss(policy, held) if rank == 0 else float("nan"))
                 log["lr"].append(opt.param_groups[0]["lr"])
                 if variant == "intent":
                     log["gate"].append(torch.sigmoid(policy.fusion.alpha).item())
                 save()
-            if step % 10 == 0 or step == cfg.steps:
+            if bar is not None and (step % 10 == 0 or step == cfg.steps):
                 shown = {"loss": loss.item()}
                 if log["held_out_loss"]:
                     shown["held-out"] = log["held_out_loss"][-1]
@@ -540,8 +576,17 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
               "(continue with --resume)")
         raise
     save()
-    policy.save_pretrained(run_dir)
-    write_json(os.path.join(run_dir, "train_log.json"), log)
+    if world > 1:  # the ranks must hold the same weights, or the gradients were not shared
+        flat = torch.cat([p.detach().flatten() for p in policy.parameters()])
+        spread = flat.clone()
+        dist.all_reduce(spread, op=dist.ReduceOp.MAX)
+        same = torch.tensor([float(torch.equal(spread, flat))])
+        dist.all_reduce(same, op=dist.ReduceOp.MIN)
+        if same.item() < 1:
+            raise RuntimeError(f"[{variant}] the {world} processes ended with different weights")
+    if rank == 0:
+        policy.save_pretrained(run_dir)
+        write_json(os.path.join(run_dir, "train_log.json"), log)
     return policy, log
 
 
@@ -744,11 +789,18 @@ def run(cfg: TrainConfig) -> list[dict]:
     """The whole job for one config: demos, training, evaluation, results and figures."""
     cfg.validate()
     t_job = time.time()
-    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    rank, world = distributed()
+    if world > 1 and cfg.eval_only:
+        raise ValueError("--eval-only under torchrun; accepted: evaluate in one process")
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // world))
     seed_everything(cfg.seed)
     os.makedirs(cfg.out, exist_ok=True)
     task_ids = cfg.task_ids()
-    demos = load_demos(task_ids, cfg, ivm.IntentVLAConfig().image_size)
+    for turn in (0, 1):  # rank 0 writes the demo cache, then the others read it
+        if (rank == 0) == (turn == 0):
+            demos = load_demos(task_ids, cfg, ivm.IntentVLAConfig().image_size)
+        if world > 1:
+            dist.barrier()
     print(f"demos: {', '.join(f'{toy_env.TASKS[k].name} {len(d):,} frames' for k, d in demos.items())}")
     policies, logs = {}, {}
     for variant in cfg.variants():
@@ -761,6 +813,8 @@ def run(cfg: TrainConfig) -> list[dict]:
                     logs[variant] = json.load(f)
         else:
             policies[variant], logs[variant] = train_policy(variant, cfg, demos)
+    if rank:
+        return []  # data-parallel training done; rank 0 evaluates
     records = []
     for variant, policy in policies.items():
         print(f"[{variant}] closed-loop evaluation ({cfg.eval_episodes} episodes per task, "
@@ -789,6 +843,8 @@ def run(cfg: TrainConfig) -> list[dict]:
 def main(argv=None) -> None:
     args = build_parser().parse_args(argv)
     cfg = TrainConfig(**vars(args))
+    if int(os.environ.get("RANK", "0")):
+        sys.stdout = open(os.devnull, "w")  # under torchrun only rank 0 reports
     try:
         run(cfg)
     except KeyboardInterrupt:
@@ -796,6 +852,9 @@ def main(argv=None) -> None:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
 
 
 if __name__ == "__main__":

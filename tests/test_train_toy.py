@@ -2,6 +2,8 @@
 after an interruption ends where an uninterrupted run ends, and bad flags are refused."""
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -134,3 +136,25 @@ def test_resume_refuses_other_settings_and_r_must_be_below_h(tmp_path, monkeypat
         tt.train_policy("frame", tiny(tmp_path, steps=3, lr=0.5, resume=True), demos)
     with pytest.raises(ValueError, match="replan=8; accepted: 1 <= replan < chunk_size = 8"):
         tiny(tmp_path, replan=8).validate()
+
+
+def test_torchrun_two_processes_give_the_one_process_loss_curve(tmp_path):
+    """DDP on gloo with two CPU processes against one process, same global batch: each rank
+    trains on a strided half of one global batch and one draw of flow noise, so the curves
+    agree up to float summation order (stated tolerance: 1e-4 relative)."""
+    args = ["train_toy.py", "--tasks", "MoveBlockToOtherGrid", "--policies", "frame",
+            "--steps", "30", "--batch-size", "16", "--n-demos", "10", "--eval-episodes", "0",
+            "--eval-every", "10", "--context-pretrain-steps", "5", "--no-figures", "--threads", "1"]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    logs = {}
+    for name, launcher in (("one", []), ("two", ["-m", "torch.distributed.run", "--standalone",
+                                                "--nproc-per-node", "2"])):
+        out = tmp_path / name
+        done = subprocess.run([sys.executable, *launcher, *args, "--out", str(out)], cwd=root,
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        with open(out / "frame" / "train_log.json") as f:
+            logs[name] = json.load(f)
+    for key in ("held_out_loss", "loss"):
+        np.testing.assert_allclose(logs["two"][key], logs["one"][key], rtol=1e-4, err_msg=key)
+    assert logs["one"]["step"] == logs["two"]["step"] == [10, 20, 30]
