@@ -36,8 +36,10 @@ What does not live here
     extra: ``intentvla_backbones.py``.
 
 Where the toy departs from the paper (each is repeated beside its code)
-    * No pretrained VLM: q_psi is a small conv stem + a few transformer layers over image,
-      word and proprio tokens. No pretrained VGGT: g_phi is a small encoder with VGGT's token
+    * No pretrained VLM: q_psi is a small conv stem + a few transformer layers over image
+      patch, keypoint (spatial softmax), word and proprio tokens, taught where things are by a
+      short geometry pretraining (``pretrain_context_encoder``) in place of the VLM's own
+      pretraining, then trained with the policy as the paper trains its VLM. No pretrained VGGT: g_phi is a small encoder with VGGT's token
       layout (1 camera + 4 register tokens per frame) that we pretrain on toy geometry
       (``pretrain_history_encoder``) and then freeze, as the paper freezes VGGT.
     * To let a frozen g_phi be computed once per dataset frame (the 2-core CPU budget), its
@@ -47,6 +49,7 @@ Where the toy departs from the paper (each is repeated beside its code)
 Training side in five lines (what train_toy.py is meant to do)
     policy = IntentVLAPolicy(IntentVLAConfig(variant="intent", instructions=(demos.instruction,)))
     policy.set_normalization(IntentVLAPolicy.compute_normalization(demos))
+    pretrain_context_encoder(policy, demos.images, demos.geometry)
     pretrain_history_encoder(policy, demos.images, demos.geometry, demos.episode, demos.step)
     data = DemoData(policy, demos); opt = make_optimizer(policy.parameters(), 1e-3)
     loss = policy.compute_loss(data.batch(rows)); loss.backward(); opt.step()   # per step

@@ -507,3 +507,11 @@ def test_normalisation_round_trip():
     torch.testing.assert_close(p.mean(0), torch.zeros(3), atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="normalisation stats: got keys"):
         policy.set_normalization({"proprio_mean": [0, 0, 0]})
+
+
+def test_context_pretraining_learns_geometry_and_checks_its_input():
+    policy, _, demos = build("frame")
+    out = M.pretrain_context_encoder(policy, demos["images"], demos["geometry"], steps=40, batch=8)
+    assert len(out["loss"]) == 40 and np.mean(out["loss"][-5:]) < 0.7 * np.mean(out["loss"][:5])
+    with pytest.raises(ValueError, match="geometry: got shape"):
+        M.pretrain_context_encoder(policy, demos["images"], demos["geometry"][:, :4], steps=1)
