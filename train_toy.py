@@ -26,7 +26,9 @@ import json
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from typing import Iterable
 
@@ -531,13 +533,24 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     t_start = time.time() - log["train_seconds"]
     budget = cfg.minutes * 60.0
     policy.train()
+    # Ctrl-C only raises a flag, read at the top of the next step, so a checkpoint never holds
+    # weights one update ahead of its step counter; a second Ctrl-C interrupts at once.
+    stop: list[bool] = []
+
+    def on_sigint(*_):
+        if stop:
+            raise KeyboardInterrupt
+        stop.append(True)
+
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if in_main else None
     try:
         while step < cfg.steps:
             elapsed = time.time() - t_start
             if budget and elapsed >= budget:
                 print(f"\n[{variant}] time budget of {cfg.minutes} min reached at step {step}")
                 break
-            if interrupt_at is not None and step == interrupt_at:
+            if stop or (interrupt_at is not None and step == interrupt_at):
                 raise KeyboardInterrupt
             progress = max(step / cfg.steps, elapsed / budget if budget else 0.0)
             for group in opt.param_groups:
@@ -575,6 +588,9 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
         print(f"\n[{variant}] interrupted at step {step}; checkpoint saved to {ckpt_path} "
               "(continue with --resume)")
         raise
+    finally:
+        if in_main:
+            signal.signal(signal.SIGINT, previous)
     save()
     if world > 1:  # the ranks must hold the same weights, or the gradients were not shared
         flat = torch.cat([p.detach().flatten() for p in policy.parameters()])

@@ -1,7 +1,9 @@
 """Fast end-to-end checks of train_toy.py: a tiny run writes a valid results file, resume
 after an interruption ends where an uninterrupted run ends, and bad flags are refused."""
+import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -158,3 +160,30 @@ def test_torchrun_two_processes_give_the_one_process_loss_curve(tmp_path):
     for key in ("held_out_loss", "loss"):
         np.testing.assert_allclose(logs["two"][key], logs["one"][key], rtol=1e-4, err_msg=key)
     assert logs["one"]["step"] == logs["two"]["step"] == [10, 20, 30]
+
+
+def test_ctrl_c_stops_at_a_step_boundary_and_the_checkpoint_resumes(tmp_path, monkeypatch):
+    """A real SIGINT in the middle of step 3: the step completes, the checkpoint says step 3,
+    and resuming from it ends with the weights of an uninterrupted run."""
+    monkeypatch.chdir(tmp_path)
+    torch.set_num_threads(1)
+    cfg = tiny(tmp_path, policies="frame", steps=6)
+    demos = tt.load_demos(cfg.task_ids(), cfg, 48)
+    full, _ = tt.train_policy("frame", dataclasses.replace(cfg, out=str(tmp_path / "full")), demos)
+    real, calls = tt.MultiTaskBatches.sample, []
+
+    def sample_then_ctrl_c(self, gen):
+        calls.append(1)
+        if len(calls) == 3:
+            signal.raise_signal(signal.SIGINT)  # as if the user pressed Ctrl-C right now
+        return real(self, gen)
+
+    monkeypatch.setattr(tt.MultiTaskBatches, "sample", sample_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        tt.train_policy("frame", cfg, demos)
+    assert tt.load_checkpoint(os.path.join(cfg.out, "frame", "checkpoint.pt"))["step"] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    monkeypatch.setattr(tt.MultiTaskBatches, "sample", real)
+    resumed, _ = tt.train_policy("frame", dataclasses.replace(cfg, resume=True), demos)
+    for k, v in full.state_dict().items():
+        torch.testing.assert_close(resumed.state_dict()[k], v, msg=k)
