@@ -1730,6 +1730,8 @@ def pretrain_context_encoder(policy: "IntentVLAPolicy", frames, geometry, steps:
     head = nn.Linear(cfg.d_model, cfg.geometry_dim).to(device)
     n_image = enc.tokens_per_frame
     gen = torch.Generator().manual_seed(seed)
+    trainable = [p.requires_grad for p in enc.parameters()]
+    enc.requires_grad_(True)  # also when q_psi is to stay frozen afterwards
     opt = make_optimizer(list(enc.parameters()) + list(head.parameters()), lr)
     text = policy.tokenize([policy.instruction]).expand(batch, -1)
     proprio = torch.zeros(batch, cfg.proprio_dim, device=device)
@@ -1742,6 +1744,8 @@ def pretrain_context_encoder(policy: "IntentVLAPolicy", frames, geometry, steps:
         loss.backward()
         opt.step()
         out["loss"].append(loss.item())
+    for p, flag in zip(enc.parameters(), trainable):
+        p.requires_grad_(flag)
     out["seconds"] = time.time() - t0
     return out
 

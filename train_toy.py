@@ -260,6 +260,8 @@ def distributed() -> tuple[int, int]:
     if world == 1:
         return 0, 1
     if not dist.is_initialized():
+        if torch.cuda.is_available():  # one GPU per process: cuda means this rank's own
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         dist.init_process_group("gloo" if not torch.cuda.is_available() else None)
     return dist.get_rank(), world
 
@@ -382,7 +384,8 @@ def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, flo
     """q_psi's weights after geometry pretraining and its seconds, computed once per process
     and run settings and then shared, so frame-only and IntentVLA-mini start from the same
     perception. Runs on a forked RNG: it does not shift the training's random streams."""
-    key = json.dumps(training_fields(cfg), sort_keys=True)
+    geometry = np.asarray(table["geometry"], np.float64)
+    key = json.dumps([training_fields(cfg), geometry.shape, float(geometry.sum())], sort_keys=True)
     if key not in _PRETRAINED_CONTEXT:
         with torch.random.fork_rng():
             torch.manual_seed(cfg.seed)
@@ -539,6 +542,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
 
     def on_sigint(*_):
         if stop:
+            stop.append(False)  # forced: the state may be mid-update, so nothing is saved
             raise KeyboardInterrupt
         stop.append(True)
 
@@ -546,11 +550,15 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     previous = signal.signal(signal.SIGINT, on_sigint) if in_main else None
     try:
         while step < cfg.steps:
-            elapsed = time.time() - t_start
+            elapsed, halt = time.time() - t_start, bool(stop)
+            if world > 1:  # one decision for all ranks: the slowest clock, anyone's Ctrl-C
+                shared = torch.tensor([elapsed, float(halt)], dtype=torch.float64)
+                dist.all_reduce(shared, op=dist.ReduceOp.MAX)
+                elapsed, halt = shared[0].item(), bool(shared[1].item())
             if budget and elapsed >= budget:
                 print(f"\n[{variant}] time budget of {cfg.minutes} min reached at step {step}")
                 break
-            if stop or (interrupt_at is not None and step == interrupt_at):
+            if halt or (interrupt_at is not None and step == interrupt_at):
                 raise KeyboardInterrupt
             progress = max(step / cfg.steps, elapsed / budget if budget else 0.0)
             for group in opt.param_groups:
@@ -584,21 +592,23 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                     shown["held-out"] = log["held_out_loss"][-1]
                 bar.update(step, **shown)
     except KeyboardInterrupt:
+        if False in stop:
+            print(f"\n[{variant}] interrupted twice: the last checkpoint is the one written at a "
+                  f"multiple of --eval-every")
+            raise
         save()
         print(f"\n[{variant}] interrupted at step {step}; checkpoint saved to {ckpt_path} "
               "(continue with --resume)")
         raise
     finally:
         if in_main:
-            signal.signal(signal.SIGINT, previous)
+            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
     save()
     if world > 1:  # the ranks must hold the same weights, or the gradients were not shared
-        flat = torch.cat([p.detach().flatten() for p in policy.parameters()])
-        spread = flat.clone()
-        dist.all_reduce(spread, op=dist.ReduceOp.MAX)
-        same = torch.tensor([float(torch.equal(spread, flat))])
-        dist.all_reduce(same, op=dist.ReduceOp.MIN)
-        if same.item() < 1:
+        sums = torch.stack([p.detach().double().sum() for p in policy.parameters()])
+        spread = torch.stack([sums, -sums])
+        dist.all_reduce(spread, op=dist.ReduceOp.MAX)  # max and -min of every checksum
+        if not torch.equal(spread[0], -spread[1]):
             raise RuntimeError(f"[{variant}] the {world} processes ended with different weights")
     if rank == 0:
         policy.save_pretrained(run_dir)

@@ -48,7 +48,7 @@ def uncommitted_episode(task_id: str, seed: int, replan: int, rng: np.random.Gen
     env = toy_env.make_env(task_id)
     env.reset(seed=seed)
     u = env.unwrapped
-    dest, waiting = None, False
+    dest, waiting = None, None
     for t in range(toy_env.TASKS[task_id].max_episode_steps):
         expert = toy_env.expert_action(env)
         decision = t % replan == 0
@@ -60,7 +60,9 @@ def uncommitted_episode(task_id: str, seed: int, replan: int, rng: np.random.Gen
         else:
             dest = None
             in_dwell = u.task.name == "CookAndReturn" and u._on_skillet()
-            if in_dwell and decision:
+            if not in_dwell:
+                waiting = None
+            elif decision or waiting is None:
                 waiting = bool(rng.integers(2))  # wait, or take it back now
             action = np.r_[u.obj.position, -1.0 if waiting else 1.0] if in_dwell else expert
         _, _, terminated, truncated, info = env.step(action)

@@ -515,3 +515,12 @@ def test_context_pretraining_learns_geometry_and_checks_its_input():
     assert len(out["loss"]) == 40 and np.mean(out["loss"][-5:]) < 0.7 * np.mean(out["loss"][:5])
     with pytest.raises(ValueError, match="geometry: got shape"):
         M.pretrain_context_encoder(policy, demos["images"], demos["geometry"][:, :4], steps=1)
+
+
+def test_context_pretraining_teaches_a_frozen_encoder_and_keeps_it_frozen():
+    policy, _, demos = build("frame", freeze_context_encoder=True)
+    before = [p.detach().clone() for p in policy.context_encoder.parameters()]
+    M.pretrain_context_encoder(policy, demos["images"], demos["geometry"], steps=3, batch=4)
+    after = list(policy.context_encoder.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(after, before))
+    assert not any(p.requires_grad for p in after)
