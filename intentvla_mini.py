@@ -122,7 +122,7 @@ class IntentVLAConfig:
     action_dim: int = 3
     """d_a: width of one action [target_x, target_y, grip]."""
     geometry_dim: int = 12
-    """G: width of the per-frame geometry target used only by the history-encoder pretraining."""
+    """G: width of the per-frame geometry target used only by the two geometry pretrainings."""
     instructions: tuple = TOY_INSTRUCTIONS
     """Instructions the word-level tokenizer is built from; the first is select_action's default."""
     num_intents: int = 4
@@ -1706,6 +1706,16 @@ def make_optimizer(params, lr: float, weight_decay: float = 0.0) -> torch.optim.
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
 
 
+def _pretraining_inputs(frames, geometry, cfg: IntentVLAConfig, device) -> tuple[Tensor, Tensor]:
+    """Both geometry pretrainings' inputs: frames as float (N,3,S,S) and the (N, G) geometry
+    checked and standardised per column."""
+    frames = prepare_images(frames, cfg.image_size, "frames").to(device)
+    geo = torch.as_tensor(np.asarray(geometry), dtype=torch.float32, device=device)
+    if geo.shape != (len(frames), cfg.geometry_dim) or not bool(torch.isfinite(geo).all()):
+        raise ValueError(f"geometry: got shape {tuple(geo.shape)}; accepted: finite ({len(frames)}, {cfg.geometry_dim})")
+    return frames, (geo - geo.mean(0)) / geo.std(0).clamp_min(1e-3)
+
+
 def pretrain_context_encoder(policy: "IntentVLAPolicy", frames, geometry, steps: int = 300,
                              batch: int = 64, lr: float = 1e-3, seed: int = 0) -> dict:
     """Teach q_psi where things are before the policy is trained (any variant).
@@ -1722,11 +1732,7 @@ def pretrain_context_encoder(policy: "IntentVLAPolicy", frames, geometry, steps:
     Returns {"loss": [...], "seconds": wall time}."""
     enc, cfg = policy.context_encoder, policy.config
     device = policy.device
-    frames = prepare_images(frames, cfg.image_size, "frames").to(device)
-    geo = torch.as_tensor(np.asarray(geometry), dtype=torch.float32, device=device)
-    if geo.shape != (len(frames), cfg.geometry_dim) or not bool(torch.isfinite(geo).all()):
-        raise ValueError(f"geometry: got shape {tuple(geo.shape)}; accepted: finite ({len(frames)}, {cfg.geometry_dim})")
-    geo_n = (geo - geo.mean(0)) / geo.std(0).clamp_min(1e-3)
+    frames, geo_n = _pretraining_inputs(frames, geometry, cfg, device)
     head = nn.Linear(cfg.d_model, cfg.geometry_dim).to(device)
     n_image = enc.tokens_per_frame
     gen = torch.Generator().manual_seed(seed)
@@ -1776,14 +1782,10 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
                          "an IntentVLAPolicy with a history encoder (intent, memory) or a HistoryEncoder")
     cfg = enc.config
     device = next(enc.parameters()).device
-    frames = prepare_images(frames, cfg.image_size, "frames").to(device)
-    geo = torch.as_tensor(np.asarray(geometry), dtype=torch.float32, device=device)
-    if geo.shape != (len(frames), cfg.geometry_dim) or not bool(torch.isfinite(geo).all()):
-        raise ValueError(f"geometry: got shape {tuple(geo.shape)}; accepted: finite ({len(frames)}, {cfg.geometry_dim})")
+    frames, geo_n = _pretraining_inputs(frames, geometry, cfg, device)
     window = torch.from_numpy(history_indices(episode, step, cfg.encoder_window())).to(device)
     k = window.shape[1]
     prev = torch.cat([window[:, :1], window[:, :-1]], 1)  # the previous window frame (itself first)
-    geo_n = (geo - geo.mean(0)) / geo.std(0).clamp_min(1e-3)
     delta = geo_n[window] - geo_n[prev]
     delta = delta / delta.flatten(0, 1).std(0).clamp_min(1e-3)
     gen = torch.Generator().manual_seed(seed)

@@ -260,9 +260,10 @@ def distributed() -> tuple[int, int]:
     if world == 1:
         return 0, 1
     if not dist.is_initialized():
-        if torch.cuda.is_available():  # one GPU per process: cuda means this rank's own
+        cuda = torch.cuda.is_available()
+        if cuda:  # one GPU per process: cuda means this rank's own
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group("gloo" if not torch.cuda.is_available() else None)
+        dist.init_process_group(None if cuda else "gloo")
     return dist.get_rank(), world
 
 
@@ -499,13 +500,13 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
             own = policy.context_encoder.state_dict()  # raw variants: more frame slots
             policy.context_encoder.load_state_dict(
                 {k: v for k, v in weights.items() if own[k].shape == v.shape}, strict=False)
-    if ckpt is None and isinstance(policy.history_encoder, ivm.HistoryEncoder):  # vggt: pretrained
-        t0 = time.time()
-        ivm.pretrain_history_encoder(policy, table["images"], table["geometry"], table["episode"],
-                                     table["step"], seed=cfg.seed)
-        log["pretrain_seconds"] = time.time() - t0
-        print(f"[{variant}] history encoder pretrained on geometry in "
-              f"{log['pretrain_seconds']:.1f}s (no intent labels), then frozen")
+        if isinstance(policy.history_encoder, ivm.HistoryEncoder):  # vggt comes pretrained
+            t0 = time.time()
+            ivm.pretrain_history_encoder(policy, table["images"], table["geometry"],
+                                         table["episode"], table["step"], seed=cfg.seed)
+            log["pretrain_seconds"] = time.time() - t0
+            print(f"[{variant}] history encoder pretrained on geometry in "
+                  f"{log['pretrain_seconds']:.1f}s (no intent labels), then frozen")
     batches = MultiTaskBatches(policy, demos, cfg.batch_size)
     held = batches.held_out()
     counts = policy.parameter_counts()
@@ -822,11 +823,11 @@ def run(cfg: TrainConfig) -> list[dict]:
     seed_everything(cfg.seed)
     os.makedirs(cfg.out, exist_ok=True)
     task_ids = cfg.task_ids()
-    for turn in (0, 1):  # rank 0 writes the demo cache, then the others read it
-        if (rank == 0) == (turn == 0):
-            demos = load_demos(task_ids, cfg, ivm.IntentVLAConfig().image_size)
-        if world > 1:
-            dist.barrier()
+    if rank:  # rank 0 writes the demo cache first, then the others read it
+        dist.barrier()
+    demos = load_demos(task_ids, cfg, ivm.IntentVLAConfig().image_size)
+    if world > 1 and rank == 0:
+        dist.barrier()
     print(f"demos: {', '.join(f'{toy_env.TASKS[k].name} {len(d):,} frames' for k, d in demos.items())}")
     policies, logs = {}, {}
     for variant in cfg.variants():
