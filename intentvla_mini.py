@@ -121,8 +121,12 @@ class IntentVLAConfig:
     """Width of the proprio vector [agent_x, agent_y, gripper]."""
     action_dim: int = 3
     """d_a: width of one action [target_x, target_y, grip]."""
-    geometry_dim: int = 12
-    """G: width of the per-frame geometry target used only by the two geometry pretrainings."""
+    geometry_dim: int = 13
+    """G: width of the per-frame geometry target used only by the two geometry pretrainings
+    (toy_env.AliasedTableEnv.geometry: agent, object, place centres, gripper state). The
+    gripper state is in it because a history encoder pretrained on positions alone hardly
+    encoded the ring's colour, the one cue of a release on the far pad (0.66 -> 0.88 success
+    on MoveBlockOutAndBack, seed 0, when it was added)."""
     instructions: tuple = TOY_INSTRUCTIONS
     """Instructions the word-level tokenizer is built from; the first is select_action's default."""
     num_intents: int = 4
@@ -1723,9 +1727,9 @@ def pretrain_context_encoder(policy: "IntentVLAPolicy", frames, geometry, steps:
     Toy stand-in for the VLM's own pretraining: the paper fine-tunes Qwen3-VL, which already
     localises objects; a small CNN from scratch does not, and a policy that cannot place the
     block within two pixels fails at the grasp whatever its history tells it. So the context
-    encoder first regresses each single frame's geometry vector (agent, object, place centres;
-    no intent, no phase) from the mean of its image and keypoint tokens through a throw-away
-    linear head, for ``steps`` AdamW steps. Text is the default instruction, proprio is zero
+    encoder first regresses each single frame's geometry vector (agent, object, place centres,
+    gripper state; no intent, no phase) from the mean of its image and keypoint tokens
+    through a throw-away linear head, for ``steps`` AdamW steps. Text is the default instruction, proprio is zero
     (the image must carry the positions). Targets are standardised; the loss is MSE.
     train_toy.py runs it once per run and starts every variant from the same weights.
 
@@ -1764,7 +1768,8 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
     The paper's VGGT is pretrained on multi-view geometry and frozen; in miniature, without
     intent labels, in two phases so that it costs seconds on a CPU:
       1. per-frame stage on single frames: the camera token of a frame regresses its geometry
-         vector (``geometry`` (N, G): agent, object, place centres), through the camera head;
+         vector (``geometry`` (N, G): agent, object, place centres, gripper state), through
+         the camera head;
       2. cross-frame stage on windows drawn with the encoder's window rule, the per-frame
          tokens computed once for all frames (as training will cache them): each frame's
          camera token again regresses its geometry, its four registers the change from the

@@ -63,7 +63,14 @@ REST_TOL = PLACE_HALF  # a released object rests on a place if its centre lies o
 DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
 CENTRE_RADIUS = 0.4 * MAX_SPEED  # OppositeGrid: 4-way alias here (carries hit the centre exactly)
 DEFAULT_IMAGE_SIZE = 48
-DEMO_FORMAT_VERSION = 2
+DEMO_FORMAT_VERSION = 3
+# The expert leaves an object it released on the far place there for this many steps (the
+# release counts) before it grasps it again. With a one-step release the policy had to emit a
+# one-step "open" pulse between two "closed" stretches: flow-matching samples often skipped
+# it and carried the block back without ever setting it down (seen in traces). A short pause
+# also puts more than one open-gripper frame into the history that tells the legs apart.
+EXPERT_PAUSE_STEPS = 3
+GEOMETRY_DIM = 13  # length of AliasedTableEnv.geometry(), the geometry pretraining's target
 NAMESPACE = "IntentVLAMini"
 
 # Colours (RGB). Distinct for a reader: the gripper ring is green when open, purple when
@@ -105,7 +112,7 @@ def _register_spec(spec: TaskSpec) -> None:
 _register_spec(TaskSpec(
     "MoveBlockOutAndBack", "back_and_forth",
     "move the block to the other pad and then bring it back", 2,
-    ("reach", "carry_out", "at_far_pad", "carry_back"), 100))
+    ("reach", "carry_out", "at_far_pad", "carry_back"), 102))
 _register_spec(TaskSpec(
     "CookAndReturn", "back_and_forth",
     "cook the item on the other pad and then bring it back", 2,
@@ -415,15 +422,17 @@ class AliasedTableEnv(gym.Env):
         }
 
     def geometry(self) -> np.ndarray:
-        """(12,) float32, a function of the frame alone, for geometry pretraining: agent xy,
-        object xy, then up to four place centres sorted by (x, y), zero-padded. Sorting
-        makes it independent of which place the episode started from."""
-        out = np.zeros(12, np.float32)
+        """(13,) float32, a function of the frame alone, for geometry pretraining: agent xy,
+        object xy, up to four place centres sorted by (x, y), zero-padded, and whether the
+        gripper is closed (the ring's colour). Sorting makes it independent of which place the
+        episode started from."""
+        out = np.zeros(GEOMETRY_DIM, np.float32)
         out[0:2] = self.agent.position
         out[2:4] = self.obj.position
         order = np.lexsort((self.places[:, 1], self.places[:, 0]))
         flat = self.places[order].reshape(-1)
         out[4:4 + flat.size] = flat
+        out[12] = float(self.gripper_closed)
         return out
 
     def render(self):
@@ -622,7 +631,8 @@ def expert_action(env: gym.Env) -> np.ndarray:
     """The scripted expert's action for the env's true state (memoryless).
 
     It reaches the object, closes over it, carries it straight to the destination of the
-    episode's current intent, opens, waits while CookAndReturn's item cooks, and repeats for
+    episode's current intent, opens, waits (``EXPERT_PAUSE_STEPS``, or while CookAndReturn's
+    item cooks), and repeats for
     the return leg. Episodes differ by layout and start, so demos are multimodal across
     episodes, yet each episode commits to one continuation."""
     e: AliasedTableEnv = env.unwrapped
@@ -633,9 +643,9 @@ def expert_action(env: gym.Env) -> np.ndarray:
         if np.hypot(*(agent - dest)) < AT_TOL:
             return np.array([dest[0], dest[1], -1.0], np.float32)  # arrived: release
         return np.array([dest[0], dest[1], 1.0], np.float32)
-    waiting = isinstance(e, _BackAndForthEnv) and not e.done_far and e.rested_on[1] > 0
+    waiting = isinstance(e, _BackAndForthEnv) and 0 < e.rested_on[1] < max(e.dwell, EXPERT_PAUSE_STEPS)
     if waiting or np.hypot(*(agent - obj)) >= AT_TOL:
-        return np.array([obj[0], obj[1], -1.0], np.float32)  # reach (or wait while it cooks)
+        return np.array([obj[0], obj[1], -1.0], np.float32)  # reach (or pause, or let it cook)
     return np.array([obj[0], obj[1], 1.0], np.float32)  # over the object: grasp
 
 
@@ -650,7 +660,7 @@ DEMO_ARRAYS = {  # name -> (dtype, trailing shape given image size s)
     "ambiguous": (np.bool_, lambda s: ()),
     "num_intents": (np.int8, lambda s: ()),
     "phase": (np.int8, lambda s: ()),
-    "geometry": (np.float32, lambda s: (12,)),
+    "geometry": (np.float32, lambda s: (GEOMETRY_DIM,)),
 }
 
 

@@ -70,10 +70,11 @@ class TrainConfig:
     grad_clip: float = _field(1.0, "gradient-norm clip (the paper: 1.0)")
     seed: int = _field(0, "seed of torch, numpy, the demos and the evaluation episodes")
     n_demos: int = _field(200, "expert episodes per task (10%% of them are held out)")
-    demo_perturb: float = _field(0.0, "probability per demo step of executing a mistake "
-                                      "instead of the expert's action (toy_env."
-                                      "perturbed_action; the label stays the expert's), so "
-                                      "that the policies see how to recover")
+    demo_perturb: float = _field(0.05, "probability per demo step of executing a mistake "
+                                       "instead of the expert's action (toy_env."
+                                       "perturbed_action; the label stays the expert's), so "
+                                       "that the policies see how to recover from a missed "
+                                       "grasp (0: clean demos)")
     context_pretrain_steps: int = _field(300, "steps of the context encoder's geometry "
                                               "pretraining, run once and shared by every "
                                               "variant (0: none; see ivm.pretrain_context_encoder)")

@@ -43,7 +43,7 @@ def make_demos(n_episodes=2, T=6, size=16, seed=0):
             "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
             "episode": np.repeat(np.arange(n_episodes), T), "step": np.tile(np.arange(T), n_episodes),
             "intent": np.repeat(np.arange(n_episodes) % 2, T),
-            "geometry": rng.uniform(-1, 1, (n, 12)).astype(np.float32), "instruction": INSTR}
+            "geometry": rng.uniform(-1, 1, (n, 13)).astype(np.float32), "instruction": INSTR}
 
 
 def one_training_step(policy, demos):

@@ -48,7 +48,7 @@ def make_demos(n_episodes=2, T=10, size=16, seed=0):
             cols["episode"].append(e)
             cols["step"].append(t)
             cols["intent"].append(e % 2)
-            cols["geometry"].append([x, 0.1 * e] + [0.0] * 10)
+            cols["geometry"].append([x, 0.1 * e] + [0.0] * 11)
     demos = {k: np.asarray(v) for k, v in cols.items()}
     demos["images"] = demos["images"].astype(np.uint8)
     for k in ("proprio", "actions", "geometry"):

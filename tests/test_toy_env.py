@@ -330,10 +330,10 @@ def test_demo_file_round_trip_and_errors(tmp_path):
     meta = dict(task_id=demos.task_id, instruction=demos.instruction, image_size=32, seed=0,
                 cache_key=demos.cache_key)
     np.savez(tmp_path / "v0.npz", format_version=0, **meta, **fields)
-    with pytest.raises(ValueError, match="format version 0; accepted: 2"):
+    with pytest.raises(ValueError, match=f"format version 0; accepted: {toy_env.DEMO_FORMAT_VERSION}"):
         toy_env.Demos.load(tmp_path / "v0.npz")
     bad = dict(fields, images=fields["images"][:-1])
-    np.savez(tmp_path / "shape.npz", format_version=2, **meta, **bad)
+    np.savez(tmp_path / "shape.npz", format_version=toy_env.DEMO_FORMAT_VERSION, **meta, **bad)
     with pytest.raises(ValueError, match="field 'images' has shape"):
         toy_env.Demos.load(tmp_path / "shape.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
@@ -368,3 +368,18 @@ def test_perturbed_demos_record_the_expert_and_stay_reproducible():
         toy_env.collect_demos("MoveBlockOutAndBack", 2, seed=1).cache_key
     with pytest.raises(ValueError, match="perturb=1.0; accepted"):
         toy_env.run_expert_episode("MoveBlockOutAndBack", 0, perturb=1.0)
+
+
+def test_expert_pauses_on_the_far_pad_and_geometry_shows_the_gripper():
+    # The expert leaves the block it set down on B for EXPERT_PAUSE_STEPS steps (the release
+    # included) before it grasps it again: the grip command reads closed, then that many open
+    # steps, then closed again; the geometry target's last entry is the gripper's state.
+    records, success = toy_env.run_expert_episode("MoveBlockOutAndBack", 3)
+    assert success
+    grip = "".join("1" if r["action"][2] > 0 else "0" for r in records)
+    first_close = grip.index("1")
+    assert "1" + "0" * toy_env.EXPERT_PAUSE_STEPS + "1" in grip[first_close:]
+    assert "1" + "0" * (toy_env.EXPERT_PAUSE_STEPS + 1) not in grip[first_close:]
+    for r in records:
+        assert r["geometry"].shape == (toy_env.GEOMETRY_DIM,)
+        assert r["geometry"][12] == r["obs"]["proprio"][2]
