@@ -77,6 +77,12 @@ class TrainConfig:
     context_pretrain_steps: int = _field(300, "steps of the context encoder's geometry "
                                               "pretraining, run once and shared by every "
                                               "variant (0: none; see ivm.pretrain_context_encoder)")
+    history_pretrain_frame_steps: int = _field(400, "steps of the history encoder's geometry "
+                                                    "pretraining on single frames (frame_steps of "
+                                                    "ivm.pretrain_history_encoder)")
+    history_pretrain_window_steps: int = _field(300, "steps of its pretraining on windows "
+                                                     "(window_steps); the notebooks' FAST mode "
+                                                     "shrinks both")
     eval_every: int = _field(250, "steps between held-out loss measurements and checkpoints")
     eval_episodes: int = _field(50, "closed-loop evaluation episodes per task and policy")
     history_window: str = _field("last", "history window rule: " + ", ".join(ivm.WINDOW_RULES))
@@ -163,6 +169,10 @@ class TrainConfig:
         if self.context_pretrain_steps < 0:
             raise ValueError(f"context_pretrain_steps={self.context_pretrain_steps}; "
                              "accepted: an integer >= 0")
+        if min(self.history_pretrain_frame_steps, self.history_pretrain_window_steps) < 0:
+            raise ValueError(f"history_pretrain_frame_steps={self.history_pretrain_frame_steps}, "
+                             f"history_pretrain_window_steps={self.history_pretrain_window_steps}; "
+                             "accepted: integers >= 0")
         for variant in self.variants():  # the model settings (encoder names, kwargs, device)
             model_config(variant, self)
         if self.eval_episodes < 0 or self.n_demos < 10:
@@ -503,7 +513,9 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
         if isinstance(policy.history_encoder, ivm.HistoryEncoder):  # vggt comes pretrained
             t0 = time.time()
             ivm.pretrain_history_encoder(policy, table["images"], table["geometry"],
-                                         table["episode"], table["step"], seed=cfg.seed)
+                                         table["episode"], table["step"], seed=cfg.seed,
+                                         frame_steps=cfg.history_pretrain_frame_steps,
+                                         window_steps=cfg.history_pretrain_window_steps)
             log["pretrain_seconds"] = time.time() - t0
             print(f"[{variant}] history encoder pretrained on geometry in "
                   f"{log['pretrain_seconds']:.1f}s (no intent labels), then frozen")
