@@ -1819,3 +1819,101 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
     enc.pretrain_steps += frame_steps + window_steps
     out["seconds"] = time.time() - t0
     return out
+
+
+# ============================================================================ analysis helpers for the notebooks
+# Used by notebooks/ (and tests/test_notebooks.py); nothing above depends on them.
+@contextlib.contextmanager
+def capture_fusion_attention(policy: IntentVLAPolicy):
+    """Record what the gated cross-attention of Eq. 6 looks at.
+
+        F'_t = F_t + sigma(alpha) MHA(Q = LN(F_t), K = U~_t, V = U~_t)
+
+    Inside the ``with`` block every forward pass through ``policy.fusion`` appends its
+    attention weights to the yielded list: one float tensor (B, n_heads, N, 5K') per call,
+    where N is the number of current-context tokens F_t (the queries) and 5K' the history
+    tokens U~_t (the keys: per window frame, oldest first, its camera token and then its 4
+    register tokens, as g_phi emits them). Each row sums to 1 over the keys.
+
+    ``Attention.forward`` uses torch's fused scaled_dot_product_attention, which never
+    materialises the weights; here the same projections are applied and
+    softmax(Q K^T / sqrt(d_head)) is formed explicitly, so the fusion's output is unchanged
+    (up to float rounding). Only the intent variant has this fusion.
+
+        with capture_fusion_attention(policy) as weights:
+            policy.sample_chunks(obs, 1)
+        w = weights[-1][0].mean(dim=(0, 1)).view(K, 5)   # per (frame, token), all heads / queries
+    """
+    if getattr(policy, "fusion", None) is None:
+        raise _accepted("policy.config.variant", policy.config.variant, "'intent' (the variant with the gated fusion)")
+    attn = policy.fusion.attn
+    weights: list[Tensor] = []
+
+    def forward(x: Tensor, keys: Tensor | None = None, values: Tensor | None = None,
+                key_padding_mask: Tensor | None = None) -> Tensor:
+        keys = x if keys is None else keys
+        values = keys if values is None else values
+        (b, n, d), m, h = x.shape, keys.shape[1], attn.n_heads
+        q = attn.q(x).view(b, n, h, -1).transpose(1, 2)
+        k = attn.k(keys).view(b, m, h, -1).transpose(1, 2)
+        v = attn.v(values).view(b, m, h, -1).transpose(1, 2)
+        logits = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
+        if key_padding_mask is not None:
+            logits = logits.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
+        w = logits.softmax(-1)
+        weights.append(w.detach().float().cpu())
+        return attn.out((w @ v).transpose(1, 2).reshape(b, n, d))
+
+    attn.forward = forward  # an instance attribute shadows the class's forward
+    try:
+        yield weights
+    finally:
+        del attn.forward
+
+
+@torch.no_grad()
+def context_embeddings(policy: IntentVLAPolicy, images, proprio=None, batch_size: int = 256) -> Tensor:
+    """One vector per frame from q_psi: the mean of the frame's image and keypoint tokens of
+    F_t (the readout ``pretrain_context_encoder`` trains), (N, d).
+
+    This is what a frame-only policy knows about the current frame. The instruction is the
+    default one and proprio is zero unless given (N, P), as in the geometry pretraining, so
+    the image alone decides. images: uint8 (N,S,S,3) or float (N,3,S,S)."""
+    enc = policy.context_encoder
+    if not isinstance(enc, CurrentContextEncoder):
+        raise _accepted("context_encoder", policy.config.context_encoder, "'toy' (CurrentContextEncoder)")
+    frames = policy.prepare_images(images, "images")
+    n, cfg = len(frames), policy.config
+    p = torch.zeros(n, cfg.proprio_dim, device=policy.device) if proprio is None else \
+        policy.normalize_proprio(policy._vector(proprio, "proprio", (n, cfg.proprio_dim)))
+    out = []
+    for i in range(0, n, batch_size):
+        rows = slice(i, i + batch_size)
+        text = policy.tokenize([policy.instruction]).expand(len(frames[rows]), -1)
+        feats, _ = enc(frames[rows], text, p[rows])
+        out.append(feats[:, : enc.tokens_per_frame].mean(1).float().cpu())
+    return torch.cat(out) if out else torch.zeros(0, cfg.d_model)
+
+
+@torch.no_grad()
+def history_embeddings(policy: IntentVLAPolicy, images, episode, step, rows=None,
+                       batch_size: int = 256) -> Tensor:
+    """One vector per dataset row from g_phi: Pool(U_t) = the mean of the 5K history tokens of
+    the row's window h_t^K (the quantity e_t = W_e Pool(U_t) projects), (len(rows), d_h).
+
+    Where ``context_embeddings`` sees one frame, this sees the K frames before it (the window
+    rule of the config, padded at the episode start), so it can tell the way out from the way
+    back. images, episode, step: the whole demo arrays (windows index into them); rows: the
+    rows to embed (default all). Needs a per-frame history encoder (the toys)."""
+    enc = policy.history_encoder
+    if enc is None or not is_per_frame(enc):
+        raise _accepted("policy", policy.config.variant, "an intent / memory policy with a per-frame history encoder")
+    tokens = policy.encode_history_frames(images)  # (N, 5, d_h), once per frame
+    window = torch.from_numpy(history_indices(episode, step, policy.config.encoder_window()))
+    rows = torch.arange(len(window)) if rows is None else torch.as_tensor(np.asarray(rows), dtype=torch.long)
+    out = []
+    with policy.autocast():
+        for i in range(0, len(rows), batch_size):
+            u = enc.mix(tokens[window[rows[i: i + batch_size]]].to(policy.device))
+            out.append(u.mean(1).float().cpu())
+    return torch.cat(out) if out else torch.zeros(0, policy.config.history_dim)

@@ -895,6 +895,94 @@ def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
     plt.close(fig)
 
 
+# ----------------------------------------------------------------------------- analysis helpers for the notebooks
+# Used by notebooks/ (and tests/test_notebooks.py); nothing above depends on them.
+def planned_path(start, actions) -> np.ndarray:
+    """Where the gripper would go if it executed ``actions`` (H, 3) from position ``start``
+    (x, y), e.g. ``env.unwrapped.agent.position``: positions (H + 1, 2), row 0 = ``start``.
+
+    An action's first two numbers are a *target*, not a step: each control step the
+    controller moves straight toward the (clipped) target by at most MAX_SPEED, exactly as
+    ``step`` does (physics is not needed: the gripper is kinematic). So a chunk whose targets
+    lie far away is a path of H steps of length MAX_SPEED, and a chunk whose targets sit on
+    the gripper stays put. The expert's carry targets are the destination itself, so the mean
+    of a chunk toward A and one toward B targets the midpoint between A and B: a path toward
+    a place that is neither destination, where it stops."""
+    actions = np.asarray(actions, dtype=np.float64)
+    if actions.ndim != 2 or actions.shape[1] != 3 or not np.all(np.isfinite(actions)):
+        raise ValueError(f"actions have shape {actions.shape}; accepted: finite (H, 3)")
+    pos = np.array(tuple(start), dtype=np.float64).reshape(2)
+    path = [pos.copy()]
+    for a in np.clip(actions, -1.0, 1.0):
+        delta = np.clip(a[:2], -AGENT_LIMIT, AGENT_LIMIT) - pos
+        dist = float(np.hypot(*delta))
+        pos = pos + (delta * (MAX_SPEED / dist) if dist > MAX_SPEED else delta)
+        path.append(pos.copy())
+    return np.stack(path)
+
+
+def aliased_frames(task: str, seed: int = 0, image_size: int = DEFAULT_IMAGE_SIZE,
+                   centre: bool = False) -> dict:
+    """Frames of different intents that look the same: why the current frame is not enough.
+
+    Back-and-forth tasks: one expert episode (reset ``seed``); among its frames inside the
+    ambiguity windows, the pair with different intents (one on the way out, one on the way
+    back) whose pixels differ least, preferring, among equally close pairs, the one whose
+    gripper is farthest from both places (mid-carry). Crossing-path tasks: the expert episodes
+    of one layout (``seed``) from every start place (``options={"start_place": k}``), and the
+    same choice among frames of different episodes. ``centre=True`` (MoveBlockToOppositeGrid
+    only): the four frames at the centre crossing (num_intents 4), one per start place.
+
+    Returns {"images": (n, S, S, 3) uint8, "intents", "steps", "starts" (start place of each
+    frame's episode), "proprio" (n, 3), "num_intents", "max_abs_diff": the largest difference
+    of any pixel channel between any two of the frames, in 0..255 units}."""
+    env_id = resolve_task(task)
+    spec = TASKS[env_id]
+    env = make_env(env_id, image_size=image_size)
+    starts = [None] if spec.family == "back_and_forth" else None
+    if starts is None:
+        env.reset(seed=seed)
+        starts = list(range(len(env.unwrapped.places)))
+    if centre and spec.name != "MoveBlockToOppositeGrid":
+        raise ValueError(f"centre=True on {spec.name}; accepted only on MoveBlockToOppositeGrid")
+    env.reset(seed=seed)
+    places = env.unwrapped.places.copy()
+    env.close()
+    frames = []  # (image, intent, step, start, proprio, num_intents)
+    for k in starts:
+        records, _ = run_expert_episode(env_id, seed, image_size,
+                                        options=None if k is None else {"start_place": k})
+        for t, rec in enumerate(records):
+            info = rec["info"]
+            if info["ambiguous"] and (not centre or info["num_intents"] == 4):
+                frames.append((rec["obs"]["image"], info["intent"], t, k, rec["obs"]["proprio"],
+                               info["num_intents"]))
+    if centre:
+        picked = frames
+    else:
+        imgs = np.stack([f[0] for f in frames]).astype(np.int16)
+        intents = np.array([f[1] for f in frames])
+        starts_arr = np.array([-1 if f[3] is None else f[3] for f in frames])
+        flat = imgs.reshape(len(imgs), -1)
+        diff = np.stack([np.abs(flat - row).max(1) for row in flat])  # L-inf, one row at a time
+        valid = (intents[:, None] != intents[None]) & (spec.family == "back_and_forth"
+                                                       or starts_arr[:, None] != starts_arr[None])
+        if not valid.any():
+            raise ValueError(f"{spec.name}, seed {seed}: no two window frames of different intents")
+        best = diff[valid].min()
+        xy = np.stack([f[4][:2] for f in frames])
+        clearance = np.min(np.hypot(*(xy[:, None] - places[None]).transpose(2, 0, 1)), axis=1)
+        score = np.where(valid & (diff <= best), np.minimum(clearance[:, None], clearance[None]), -np.inf)
+        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+        picked = [frames[i], frames[j]]
+    images = np.stack([f[0] for f in picked])
+    wide = images.astype(np.int16).reshape(len(images), -1)
+    return {"images": images, "intents": [int(f[1]) for f in picked], "steps": [f[2] for f in picked],
+            "starts": [f[3] for f in picked], "proprio": np.stack([f[4] for f in picked]),
+            "num_intents": [int(f[5]) for f in picked],
+            "max_abs_diff": int(max(np.abs(wide - row).max() for row in wide))}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         description="Draw a filmstrip of one expert episode per task, with the ambiguity "
