@@ -449,18 +449,21 @@ class Attention(nn.Module):
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(kv_dim, dim), nn.Linear(kv_dim, dim)
         self.out = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, keys: Tensor | None = None, values: Tensor | None = None,
-                key_padding_mask: Tensor | None = None) -> Tensor:
+    def split_heads(self, x: Tensor, keys: Tensor | None = None,
+                    values: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Q, K, V projected and split into heads: (B, h, N, d/h), (B, h, M, d/h), (B, h, M, d/h)."""
         keys = x if keys is None else keys
         values = keys if values is None else values
-        (b, n, d), m, h = x.shape, keys.shape[1], self.n_heads
-        q = self.q(x).view(b, n, h, -1).transpose(1, 2)
-        k = self.k(keys).view(b, m, h, -1).transpose(1, 2)
-        v = self.v(values).view(b, m, h, -1).transpose(1, 2)
+        return tuple(proj(t).view(t.shape[0], t.shape[1], self.n_heads, -1).transpose(1, 2)
+                     for proj, t in ((self.q, x), (self.k, keys), (self.v, values)))
+
+    def forward(self, x: Tensor, keys: Tensor | None = None, values: Tensor | None = None,
+                key_padding_mask: Tensor | None = None) -> Tensor:
+        q, k, v = self.split_heads(x, keys, values)
         # key_padding_mask: True marks padding; SDPA's boolean mask marks what may be attended.
         mask = None if key_padding_mask is None else ~key_padding_mask[:, None, None, :]
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.out(o.transpose(1, 2).reshape(b, n, d))
+        return self.out(o.transpose(1, 2).flatten(2))
 
 
 def mlp(dim: int, ratio: int, out_dim: int | None = None) -> nn.Sequential:
@@ -1856,18 +1859,13 @@ def capture_fusion_attention(policy: IntentVLAPolicy):
 
     def forward(x: Tensor, keys: Tensor | None = None, values: Tensor | None = None,
                 key_padding_mask: Tensor | None = None) -> Tensor:
-        keys = x if keys is None else keys
-        values = keys if values is None else values
-        (b, n, d), m, h = x.shape, keys.shape[1], attn.n_heads
-        q = attn.q(x).view(b, n, h, -1).transpose(1, 2)
-        k = attn.k(keys).view(b, m, h, -1).transpose(1, 2)
-        v = attn.v(values).view(b, m, h, -1).transpose(1, 2)
+        q, k, v = attn.split_heads(x, keys, values)
         logits = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
         if key_padding_mask is not None:
             logits = logits.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
         w = logits.softmax(-1)
         weights.append(w.detach().float().cpu())
-        return attn.out((w @ v).transpose(1, 2).reshape(b, n, d))
+        return attn.out((w @ v).transpose(1, 2).flatten(2))
 
     attn.forward = forward  # an instance attribute shadows the class's forward
     try:

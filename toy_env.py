@@ -100,8 +100,8 @@ TASKS: dict[str, TaskSpec] = {}
 STEP_LIMIT_NOTE = """The paper sets each step limit to twice the training horizon. Here an
 uncommitted policy (one that, while carrying, re-draws its destination uniformly among the
 plausible ones every 4 steps and otherwise acts like the expert) then still finished by
-random walk in 13-58% of episodes; with 1.5 x the longest expert episode it finishes in 4-32%
-(benchmarks/aliasing_ceiling.py: 12%, 4%, 32%, 10% of 200 held-out episodes per task, in
+random walk in 13-58% of episodes; with 1.5 x the longest expert episode it finishes in 3-32%
+(benchmarks/aliasing_ceiling.py: 9%, 3%, 32%, 10% of 200 held-out episodes per task, in
 TASKS order), while the expert needs at most 2/3 of the limit."""
 
 
