@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -276,6 +277,16 @@ def distributed() -> tuple[int, int]:
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         dist.init_process_group(None if cuda else "gloo")
     return dist.get_rank(), world
+
+
+def code_version() -> str:
+    """Short hash of the task and model code (toy_env.py, intentvla_mini.py), stored in every
+    results record: which code made a number, and whether a stored run is still this code's."""
+    digest = hashlib.sha256()
+    for module in (toy_env, ivm):
+        with open(module.__file__, "rb") as f:
+            digest.update(f.read())
+    return digest.hexdigest()[:16]
 
 
 def seed_everything(seed: int) -> None:
@@ -863,6 +874,7 @@ def run(cfg: TrainConfig) -> list[dict]:
             rec = {"policy": variant, **evaluate(policy, task_id, cfg),
                    "train_seconds": logs[variant].get("train_seconds", float("nan")),
                    "seed": cfg.seed, "history_ablation": cfg.history_ablation,
+                   "code_version": code_version(),
                    "config": {"train": dataclasses.asdict(cfg),
                               "model": policy.config.to_dict()}}
             records.append(rec)
@@ -930,7 +942,7 @@ def opposite_grid_job(fast: bool | None = None) -> TrainConfig:
     steps per policy, batch 64 all of this task, 200 demos, the same pretrainings, 50
     evaluation episodes): on the 2-core machine about 4 minutes. Folder runs/opposite_grid
     (FAST: runs/fast_opposite_grid)."""
-    return _job(fast, "runs/opposite_grid", tasks="MoveBlockToOppositeGrid")
+    return _job(fast, "runs/opposite_grid", tasks=OPPOSITE_GRID_TASK)
 
 
 def aliasing_job(fast: bool | None = None) -> TrainConfig:
@@ -958,18 +970,12 @@ def analysis_budget(fast: bool | None = None) -> dict:
 @dataclasses.dataclass
 class TrainedRun:
     """What ``load_or_train`` returns: the config, the policies by variant (in eval mode), the
-    results records (one per policy and task, as in results.json) and the training logs."""
+    results records (one per policy and task, as in results.json)."""
 
     cfg: TrainConfig
     policies: dict
     records: list
-    logs: dict
     trained: bool  # False: loaded from the run folder
-
-    def record(self, policy: str, task: str) -> dict:
-        """The results record of one (policy variant, task id or bare name)."""
-        task_id = toy_env.resolve_task(task)
-        return next(r for r in self.records if r["policy"] == policy and r["task"] == task_id)
 
 
 def _null_to_nan(obj):
@@ -985,9 +991,9 @@ def _null_to_nan(obj):
 
 def stored_run_mismatch(cfg: TrainConfig) -> str:
     """Why ``cfg.out`` does not hold the finished run of ``cfg`` ('' if it does): results.json
-    with one record per (variant, task), no history ablation, made with the same training
-    settings (``training_fields``), evaluation episodes and model samples (a setting that a
-    record made by an older version lacks counts as its default), and every policy folder."""
+    with one record per (variant, task), no history ablation, made by this code
+    (``code_version``: the task and model code) with the same model config, training settings
+    (``training_fields``), evaluation episodes and model samples, and every policy folder."""
     path = os.path.join(cfg.out, RESULTS_FILE)
     if not os.path.exists(path):
         return f"{path} is missing"
@@ -997,15 +1003,18 @@ def stored_run_mismatch(cfg: TrainConfig) -> str:
     have = {(r.get("policy"), r.get("task")) for r in records}
     if have != want:
         return f"{path} holds {sorted(have)}; this config makes {sorted(want)}"
-    defaults = dataclasses.asdict(TrainConfig())
     fields = {**training_fields(cfg), "eval_episodes": cfg.eval_episodes,
               "model_samples": cfg.model_samples, "history_ablation": "none"}
     for r in records:
+        if r.get("code_version") != code_version():
+            return f"{path}: made by other task or model code (code_version {r.get('code_version')})"
         saved = r.get("config", {}).get("train", {})
-        changed = {k: (saved.get(k, defaults[k]), v) for k, v in fields.items()
-                   if saved.get(k, defaults[k]) != v}
+        changed = {k: (saved.get(k), v) for k, v in fields.items() if saved.get(k) != v}
         if changed:
             return f"{path}: made with other settings (stored, wanted): {changed}"
+        model = json.loads(json.dumps(model_config(r["policy"], cfg).to_dict()))
+        if r.get("config", {}).get("model") != model:
+            return f"{path}: the {r['policy']} policy was made with another model config"
     for v in cfg.variants():
         folder = os.path.join(cfg.out, v)
         missing = [n for n in (ivm.CONFIG_FILE, ivm.NORM_FILE, ivm.WEIGHTS_FILE)
@@ -1031,14 +1040,9 @@ def load_or_train(cfg: TrainConfig) -> TrainedRun:
         print(f"loaded the finished run in {cfg.out} (same settings; delete it to retrain)")
     with open(os.path.join(cfg.out, RESULTS_FILE)) as f:
         records = [_null_to_nan(r) for r in json.load(f)]
-    policies, logs = {}, {}
-    for v in cfg.variants():
-        policies[v] = ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, v)).eval()
-        log_path = os.path.join(cfg.out, v, "train_log.json")
-        if os.path.exists(log_path):
-            with open(log_path) as f:
-                logs[v] = _null_to_nan(json.load(f))
-    return TrainedRun(cfg, policies, records, logs, trained)
+    policies = {v: ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, v)).eval()
+                for v in cfg.variants()}
+    return TrainedRun(cfg, policies, records, trained)
 
 
 # ---- notebook 1: the observation-aliasing diagnostic
@@ -1082,7 +1086,8 @@ def nearest_neighbours(features, episode, step, intent, queries, k: int = 5,
     Returns per query: "different" (fraction of the k neighbours with another intent),
     "chance" (the fraction of all allowed candidates with another intent: what a feature that
     knows nothing about the intent gets), "d_same" / "d_diff" (cosine distance to the nearest
-    allowed candidate of the same / another intent; NaN if none)."""
+    allowed candidate of the same / another intent; NaN if none). A query with fewer than k
+    allowed candidates gets NaN everywhere, so all four average over the same queries."""
     x = torch.as_tensor(np.asarray(features), dtype=torch.float32)
     x = x - x.mean(0)  # centred: otherwise what every frame shares (the table) sets the cosine
     x = x / x.norm(dim=1, keepdim=True).clamp_min(1e-12)
@@ -1103,10 +1108,11 @@ def nearest_neighbours(features, episode, step, intent, queries, k: int = 5,
         valid = n_allowed >= kk
         diff = other.gather(1, top).float().mean(1)
         out["different"] += torch.where(valid, diff, torch.nan).tolist()
-        out["chance"] += ((other & allowed).sum(1) / n_allowed.clamp_min(1)).tolist()
+        chance = (other & allowed).sum(1) / n_allowed.clamp_min(1)
+        out["chance"] += torch.where(valid, chance, torch.nan).tolist()
         for name, mask in (("d_same", ~other), ("d_diff", other)):
             d = dist.masked_fill(~mask, float("inf")).min(1).values
-            out[name] += torch.where(torch.isfinite(d), d, torch.nan).tolist()
+            out[name] += torch.where(valid & torch.isfinite(d), d, torch.nan).tolist()
     return {name: np.array(v) for name, v in out.items()}
 
 
@@ -1185,7 +1191,7 @@ def plot_aliasing_diagnostic(rows: list[dict], protocol: str = "cross"):
     for a in (ax, bx):
         a.set_xticks(np.arange(len(tasks)), tasks, fontsize=7, rotation=12)
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel(f"different-intent share of top-k")
+    ax.set_ylabel("different-intent share of top-k")
     ax.legend(fontsize=6, loc="upper left")
     bx.set_yscale("log")
     bx.set_ylabel("median NN cosine distance")
@@ -1476,29 +1482,31 @@ def mode_switch_rows(results: list[dict], names: dict, r: int = 4) -> list[dict]
     """Rows of notebook 3's table from the ``teacher_forced_intents`` results of one task: one
     row per alias count M found in its windows, with the theory 1 - 1/M and, per policy in
     ``names`` ({column label: policy name}), the mean measured P_switch(t, r) over all in-window
-    pairs whose first step has that M (and the number of pairs)."""
+    pairs whose first step has that M, and under ``"pairs"`` the number of those pairs per
+    label (a pair counts only if both steps drew at least one decided chunk)."""
     task = results[0]["task"]
     ms = sorted({int(m) for res in results for m, a in zip(res["num_intents"], res["ambiguous"]) if a})
     rows = []
     for m in ms:
-        row = {"task": toy_env.TASKS[task].name, "M": m, "theory": p_switch_theory(m)}
+        row = {"task": toy_env.TASKS[task].name, "M": m, "theory": p_switch_theory(m), "pairs": {}}
         for label, name in names.items():
             vals = np.concatenate([p_switch_pairs(res, name, r, m) for res in results])
             row[label] = float(vals.mean()) if len(vals) else float("nan")
-            row["pairs"] = int(len(vals))
+            row["pairs"][label] = int(len(vals))
         rows.append(row)
     return rows
 
 
 def format_mode_switch_table(rows: list[dict]) -> str:
     """Notebook 3's table: task, M, theory 1 - 1/M, measured frame-only P_switch, measured
-    IntentVLA-mini P_switch (and the in-window pairs each mean is over)."""
+    IntentVLA-mini P_switch (and the in-window pairs each mean is over, frame-only / intent)."""
     head = (f"{'task':<26}{'M':>3}{'theory 1-1/M':>14}{'frame-only P_switch':>21}"
-            f"{'IntentVLA-mini P_switch':>25}{'pairs':>7}")
+            f"{'IntentVLA-mini P_switch':>25}{'pairs':>11}")
     lines = [head, "-" * len(head)]
     for r in rows:
+        pairs = f"{r['pairs']['frame-only']}/{r['pairs']['IntentVLA-mini']}"
         lines.append(f"{r['task']:<26}{r['M']:>3}{r['theory']:>14.2f}{r['frame-only']:>21.2f}"
-                     f"{r['IntentVLA-mini']:>25.2f}{r['pairs']:>7}")
+                     f"{r['IntentVLA-mini']:>25.2f}{pairs:>11}")
     return "\n".join(lines)
 
 

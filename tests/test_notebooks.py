@@ -89,6 +89,11 @@ def test_committed_notebook_is_small_and_valid(name):
         nb = json.load(f)
     assert nb["nbformat"] == 4 and nb["cells"][0]["cell_type"] == "markdown"
     assert "notebook_setup()" in "".join(nb["cells"][1]["source"])  # FAST switch, threads
+    # Committed with the outputs of a full run (not FAST), every code cell executed, no error.
+    outputs = [o for c in nb["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])]
+    assert all(c.get("execution_count") for c in nb["cells"] if c["cell_type"] == "code")
+    assert not [o for o in outputs if o["output_type"] == "error"]
+    assert "full mode" in "".join("".join(o.get("text", "")) for o in outputs)
 
 
 def test_notebook_3_prints_the_mode_switch_table():
@@ -161,7 +166,7 @@ def test_p_switch_pairs_stay_inside_one_window():
     np.testing.assert_allclose(tt.p_switch_pairs(fake, "p", 1), [0.5, 1.0, 0.0])  # never 3 -> 5
     np.testing.assert_allclose(tt.p_switch_pairs(fake, "p", 2), [0.5])
     row, = tt.mode_switch_rows([fake], {"frame-only": "p", "IntentVLA-mini": "p"}, r=1)
-    assert (row["M"], row["theory"], row["pairs"]) == (2, 0.5, 3)
+    assert (row["M"], row["theory"], row["pairs"]) == (2, 0.5, {"frame-only": 3, "IntentVLA-mini": 3})
     assert tt.count_intents([1, -1, 1]) == {-1: 1, 1: 2}
 
 
@@ -185,8 +190,10 @@ def test_fast_configs_and_the_stored_run_check(tmp_path, monkeypatch):
     assert tt.opposite_grid_job().task_ids() == [tt.OPPOSITE_GRID_TASK]
     cfg = tt.TrainConfig(out=str(tmp_path), n_demos=10, eval_episodes=1)
     assert "missing" in tt.stored_run_mismatch(cfg)
-    records = [{"policy": v, "task": t, "config": {"train": {**tt.training_fields(cfg),
-                                                            "eval_episodes": 1, "model_samples": 16}}}
+    records = [{"policy": v, "task": t, "code_version": tt.code_version(),
+                "config": {"train": {**tt.training_fields(cfg), "eval_episodes": 1, "model_samples": 16,
+                                     "history_ablation": "none"},
+                           "model": tt.model_config(v, cfg).to_dict()}}
                for v in cfg.variants() for t in cfg.task_ids()]
     (tmp_path / "results.json").write_text(json.dumps(records))
     assert "missing" in tt.stored_run_mismatch(cfg)  # no policy folders yet
@@ -194,9 +201,15 @@ def test_fast_configs_and_the_stored_run_check(tmp_path, monkeypatch):
         _tiny_policy(v).save_pretrained(tmp_path / v)
     assert tt.stored_run_mismatch(cfg) == ""
     assert "n_demos" in tt.stored_run_mismatch(tt.TrainConfig(out=str(tmp_path), n_demos=11, eval_episodes=1))
-    del records[0]["config"]["train"]["history_pretrain_frame_steps"]  # an older run: default assumed
-    (tmp_path / "results.json").write_text(json.dumps(records))
-    assert tt.stored_run_mismatch(cfg) == ""
+    for key, value, why in (("code_version", "0" * 16, "other task or model code"),
+                            ("model", {"geometry_dim": 12}, "another model config")):
+        changed = [dict(r) for r in records]
+        if key == "model":
+            changed[0]["config"] = {**changed[0]["config"], "model": value}
+        else:
+            changed[0][key] = value
+        (tmp_path / "results.json").write_text(json.dumps(changed))
+        assert why in tt.stored_run_mismatch(cfg)
 
 
 # ----------------------------------------------------------------------------- command line
