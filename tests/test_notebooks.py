@@ -3,11 +3,11 @@
 Every notebook is executed top to bottom in FAST mode (INTENTVLA_FAST=1: tiny budgets, one
 torch thread) by nbclient, on a kernel of *this* interpreter, with the kernel's working
 directory notebooks/ (as Jupyter opens them); a cell error fails the test. The executed copy is
-never written back. About 1.5 minutes for all three on one thread.
+never written back. About a minute for all three on one thread.
 
 The same file executes them for real, outputs written into the notebooks (what gets committed):
 
-    .venv/bin/python tests/test_notebooks.py --full --inplace      # about 15 minutes on 2 cores
+    .venv/bin/python tests/test_notebooks.py --full --inplace      # about 12 minutes on 2 cores
 """
 import argparse
 import json
