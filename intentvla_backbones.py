@@ -3,7 +3,8 @@
     pip install -r requirements-backbones.txt     # transformers, timm (and torchvision for timm)
     # vggt is not on PyPI: install it from its own repository (see VGGTHistoryEncoder)
 
-Registered in intentvla_mini (CONTEXT_ENCODER_REGISTRY, HISTORY_ENCODER_REGISTRY) as
+Importing this module registers them in intentvla_mini's registries (``register_context_encoder``,
+``register_history_encoder``; train_toy.py imports it) as
     qwen3_vl      ``Qwen3VLContextEncoder``     q_psi: Qwen3-VL through transformers; its last
                                                 hidden layer is F_t (as StarVLA's QwenGR00T)
     timm_vit_reg  ``TimmViTRegHistoryEncoder``  g_phi: a timm ViT with a class token and 4
@@ -13,8 +14,8 @@ Registered in intentvla_mini (CONTEXT_ENCODER_REGISTRY, HISTORY_ENCODER_REGISTRY
 and chosen by config.context_encoder / history_encoder plus their *_kwargs. The protocols they
 follow are written above the registries in intentvla_mini.py.
 
-This module imports only torch and intentvla_mini; each adapter imports its library when it is
-built, and a missing one raises ImportError naming what to install. Nothing here downloads
+This module imports only torch and intentvla_mini (its public names; the model file does not
+know this one); each adapter imports its library when it is built, and a missing one raises ImportError naming what to install. Nothing here downloads
 unless a kwarg names weights to load (model_name_or_path, pretrained=True).
 """
 from __future__ import annotations
@@ -161,7 +162,7 @@ class Qwen3VLContextEncoder(nn.Module):
         factor = self.patch * self.merge
         self.image_size = int(image_size or -(-cfg.image_size // factor) * factor)
         if self.image_size % factor:
-            raise ivm._accepted("qwen3_vl image_size", self.image_size, f"a multiple of patch_size * "
+            raise ivm.bad_value("qwen3_vl image_size", self.image_size, f"a multiple of patch_size * "
                                 f"spatial_merge_size = {factor}")
         self.register_buffer("mean", torch.tensor(image_mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(image_std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
@@ -253,7 +254,7 @@ class TimmViTRegHistoryEncoder(ivm.HistoryEncoder):
         self.register_buffer("std", torch.tensor(pcfg.get("std", (0.229, 0.224, 0.225))).view(1, 3, 1, 1), persistent=False)
         self.input_size = tuple(self.vit.patch_embed.img_size)
         d_h = cfg.history_dim
-        self.token_type = ivm._param(1, 1, ivm.N_SPECIAL, d_h)  # camera vs register identity
+        self.token_type = ivm.learned_embedding(1, 1, ivm.N_SPECIAL, d_h)  # camera vs register identity
         self.blocks = nn.ModuleList(ivm.TransformerBlock(d_h, cfg.n_heads, cfg.mlp_ratio)
                                     for _ in range(cfg.history_mix_layers))
         self.norm = nn.LayerNorm(d_h)
@@ -306,9 +307,9 @@ class VGGTHistoryEncoder(nn.Module):
             raise ImportError(f"the 'vggt' history encoder needs the vggt package: {VGGT_INSTALL} "
                               f"({type(err).__name__}: {err})") from err
         if not isinstance(image_size, int) or image_size < 14 or image_size % 14:
-            raise ivm._accepted("vggt image_size", image_size, "a multiple of 14 (VGGT's patch size)")
+            raise ivm.bad_value("vggt image_size", image_size, "a multiple of 14 (VGGT's patch size)")
         if not isinstance(samples_per_call, int) or samples_per_call < 1:
-            raise ivm._accepted("vggt samples_per_call", samples_per_call, "an integer >= 1")
+            raise ivm.bad_value("vggt samples_per_call", samples_per_call, "an integer >= 1")
         self.aggregator = VGGT.from_pretrained(model_name_or_path).aggregator
         self.aggregator.to(_weight_dtype(cfg, cfg.freeze_history_encoder))
         self.image_size, self.samples_per_call = image_size, samples_per_call
@@ -325,3 +326,10 @@ class VGGTHistoryEncoder(nn.Module):
             layers, start = result[0], result[-1]
             out.append(select_camera_and_register_tokens(layers[-1], int(start)).float())
         return torch.cat(out)
+
+
+# The adapters join the model's registries under these names when this module is imported
+# (train_toy.py imports it); each one imports its library only when it is built.
+ivm.register_context_encoder("qwen3_vl", Qwen3VLContextEncoder)
+ivm.register_history_encoder("timm_vit_reg", TimmViTRegHistoryEncoder)
+ivm.register_history_encoder("vggt", VGGTHistoryEncoder)

@@ -1,66 +1,60 @@
-"""IntentVLA-mini: a faithful, scaled-down IntentVLA (paper Sec. 3) in one readable file.
+"""IntentVLA-mini: the model of the paper (Sec. 3), scaled down to train on a CPU.
 
-What lives here
-    * ``IntentVLAConfig``: every size and switch, one dataclass (JSON round-trip).
-    * The model, one ``nn.Module`` per paper equation:
-        q_psi(o_t, l) -> F_t          ``CurrentContextEncoder``   (the Qwen3-VL 4B stand-in)
-        g_phi(h_t^K)  -> U_t          ``VGGTMiniEncoder`` / ``CNNHistoryEncoder`` (the VGGT-1B stand-in)
-        U~_t = LN(W_h U_t), e_t = W_e Pool(U_t)                       ``HistoryProjection``
-        F'_t = F_t + sigma(alpha) MHA(LN(F_t), U~_t, U~_t)             ``GatedCrossAttentionFusion``
-        C_t = [F'_t ; e_t]                                            ``IntentVLAPolicy.encode_context``
-        GR00T / StarVLA flow-matching DiT head                        ``ActionEncoder``, ``DiTBlock``,
-                                                                      ``FlowMatchingActionHead``
-        X_s = (1 - s) eps + s tau, L_flow, p(s), Euler sampler        ``flow_interpolate``,
-                                                                      ``flow_matching_loss``,
-                                                                      ``sample_flow_time``, ``euler_sample``
-    * Hooks for full-size backbones: q_psi and g_phi are chosen by name from two registries
-      (``CONTEXT_ENCODER_REGISTRY``, ``HISTORY_ENCODER_REGISTRY``; protocols beside them), the
-      toys above being the default entries, checked against the model when it is built.
-    * The baselines as variants of the same code path (``variant``): frame-only (Qwen3-VL-GR00T),
-      raw past frames as extra image tokens (last 4 / 4 uniformly from the last 16), a
-      MemoryVLA-style bank (``MemoryBank``, ``GatedMemoryReader``), and an oracle intent token.
-    * ``IntentVLAPolicy``: the LeRobot-style API (``reset``, ``select_action``, ``sample_chunks``,
-      ``save_pretrained``, ``from_pretrained``; for the evaluation: ``queue_empty``,
-      ``last_chunk``, ``history_ablation``) and the training-side entry points
-      (``compute_loss``, ``compute_normalization``, ``set_normalization``,
-      ``encode_history_frames``).
-    * Data helpers shared by training and inference so that both see the same history:
-      ``WindowSpec`` / ``history_indices`` (the window rule with episode-start padding),
-      ``chunk_indices``, ``build_memory_banks``, ``DemoData`` (demo arrays -> ``compute_loss``
-      batches) and ``pretrain_history_encoder`` (the geometry pretraining, no intent labels).
+A newcomer's path: one training batch, from the demos to the loss
+    toy_env.collect_demos        expert episodes of a task -> a ``Demos`` table (one row per step)
+    train_toy.DemoBatches.sample  rows -> a batch: o_t, proprio, the target chunk tau_t, the
+                                 window h_t^K (``history_indices``) as cached per-frame tokens
+    IntentVLAPolicy.compute_loss the public boundary: checks the batch, normalises proprio and
+                                 actions, draws the flow noise eps and time s
+    IntentVLA.encode_context     C_t = [F'_t ; e_t] (Eq. 7) from q_psi, g_phi, the projection
+                                 and the gated fusion
+    IntentVLA.forward            X_s = (1 - s) eps + s tau through the DiT head V_theta
+    flow_matching_loss           L_flow = || V_theta(X_s, s | C_t) - (tau - eps) ||^2 (Eq. 8)
+
+What lives here, in the paper's order
+    ``IntentVLAConfig``    every size and switch (plain fields, JSON round-trip)
+    windows                ``WindowSpec``, ``history_indices``, ``chunk_indices``: which frames
+                           h_t^K holds, shared by training and inference
+    layers                 attention, transformer block, tokenizer, embeddings
+    q_psi(o_t, l) -> F_t   ``CurrentContextEncoder`` (the Qwen3-VL 4B stand-in)
+    g_phi(h_t^K) -> U_t    ``VGGTMiniEncoder`` / ``CNNHistoryEncoder`` (the VGGT-1B stand-in)
+    encoder hooks          ``CONTEXT_ENCODER_REGISTRY``, ``HISTORY_ENCODER_REGISTRY``: q_psi and
+                           g_phi by name, so full-size backbones plug in (protocols beside them)
+    U~_t, e_t              ``HistoryProjection``  (Eqs. 4-5)
+    F'_t                   ``GatedCrossAttentionFusion``  (Eq. 6)
+    memory baseline        ``MemoryBank``, ``GatedMemoryReader`` (MemoryVLA-style)
+    flow head              ``FlowMatchingActionHead`` (GR00T's DiT), ``sample_flow_time``,
+                           ``flow_interpolate``, ``flow_matching_loss``, ``euler_sample``
+    ``IntentVLA``          the network: ``encode_context`` (Eq. 7), ``forward`` -> L_flow,
+                           ``sample`` (Euler); every variant on one code path
+    ``IntentVLAPolicy``    the LeRobot-style wrapper: input checks, normalisation, tokenizer,
+                           ``reset`` / ``select_action`` (frame buffer, action queue),
+                           ``sample_chunks``, ``save_pretrained`` / ``from_pretrained``
 
 What does not live here
-    Training loops, closed-loop evaluation, ICC-L2 / P_switch analysis: ``train_toy.py``.
-    The environments and demos: ``toy_env.py``.
-    The adapters over real backbones (Qwen3-VL, a timm ViT with registers, VGGT), an optional
-    extra: ``intentvla_backbones.py``.
+    Demos, batches, geometry pretraining, the training loop: ``train_toy.py``. Closed-loop
+    evaluation and the metrics: ``evaluation.py``. The tasks: ``toy_env.py``. Adapters over
+    real backbones: their own module, an optional extra that registers them in the encoder
+    registries when it is imported (README, "Full-size backbones"). Why each default is what
+    it is: ``docs/design_notes.md``.
 
-Where the toy departs from the paper (each is repeated beside its code)
-    * No pretrained VLM: q_psi is a small conv stem + a few transformer layers over image
-      patch, keypoint (spatial softmax), word and proprio tokens, taught where things are by a
-      short geometry pretraining (``pretrain_context_encoder``) in place of the VLM's own
-      pretraining, then trained with the policy as the paper trains its VLM. No pretrained VGGT: g_phi is a small encoder with VGGT's token
-      layout (1 camera + 4 register tokens per frame) that we pretrain on toy geometry
-      (``pretrain_history_encoder``) and then freeze, as the paper freezes VGGT.
-    * To let a frozen g_phi be computed once per dataset frame (the 2-core CPU budget), its
-      per-frame stage (``encode_frames``) is separated from its cross-frame stage (``mix``);
-      in ``vggt_mini`` the global attention runs over the camera and register tokens only.
-
-Training side in five lines (what train_toy.py is meant to do)
-    policy = IntentVLAPolicy(IntentVLAConfig(variant="intent", instructions=(demos.instruction,)))
-    policy.set_normalization(IntentVLAPolicy.compute_normalization(demos))
-    pretrain_context_encoder(policy, demos.images, demos.geometry)
-    pretrain_history_encoder(policy, demos.images, demos.geometry, demos.episode, demos.step)
-    data = DemoData(policy, demos); opt = make_optimizer(policy.parameters(), 1e-3)
-    loss = policy.compute_loss(data.batch(rows)); loss.backward(); opt.step()   # per step
-    Keep the learning rate constant for the first ~1,000 steps: in a prototype an early decay
-    stopped the policy from ever learning to read its history.
+Where the toy departs from the paper (each is said again beside its code)
+    * No pretrained VLM: q_psi is a small conv stem + transformer layers over patch, keypoint,
+      word and proprio tokens, taught where things are by a short geometry pretraining
+      (``train_toy.pretrain_context_encoder``), then trained with the policy as the paper
+      trains its VLM.
+    * No pretrained VGGT: g_phi has VGGT's token layout (1 camera + 4 register tokens per
+      frame), is pretrained on toy geometry (``train_toy.pretrain_history_encoder``, no intent
+      labels) and then frozen, as the paper freezes VGGT. Its per-frame stage
+      (``encode_frames``) is split from its cross-frame stage (``mix``) so that a frozen encoder
+      runs once per dataset frame; ``vggt_mini``'s global attention runs over the camera and
+      register tokens only.
 
 Conventions
-    Flow time s follows GR00T: s = 1 is the data end, s = 0 the noise end. Images enter as
-    uint8 (..., S, S, 3) or as float (..., 3, S, S) in [0, 1]; ``prepare_images`` converts once.
-    Proprio and actions enter in env units; the policy normalises them with statistics from the
-    demos (``compute_normalization``), stored beside the weights.
+    Flow time s follows GR00T: s = 1 is the data end, s = 0 the noise end. Images enter the
+    policy as uint8 (..., S, S, 3) or float (..., 3, S, S) in [0, 1]. Proprio and actions enter
+    the policy in env units; the network sees them normalised (statistics from the demos,
+    stored beside the weights).
 """
 from __future__ import annotations
 
@@ -71,9 +65,6 @@ import json
 import math
 import os
 import re
-import tempfile
-import time
-import warnings
 from collections import deque
 from typing import Callable
 
@@ -82,11 +73,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from run_utils import atomic_write, read_json
+
 Tensor = torch.Tensor
 
 VARIANTS = ("frame", "raw_last", "raw_uniform", "memory", "intent", "oracle")
 RAW_VARIANTS = ("raw_last", "raw_uniform")
-HISTORY_ENCODERS = ("vggt_mini", "cnn")  # the toy kinds of g_phi; every name: HISTORY_ENCODER_REGISTRY
+TOY_HISTORY_ENCODERS = ("vggt_mini", "cnn")  # every registered name: HISTORY_ENCODER_REGISTRY
 AUTOCAST_DTYPES = ("none", "bf16")
 WINDOW_RULES = ("last", "uniform", "stride", "current")
 HISTORY_ABLATIONS = ("none", "shuffle", "blank")  # evaluation-time: keep / permute / blank the history
@@ -102,7 +95,7 @@ TOY_INSTRUCTIONS = (
 CONFIG_FILE, NORM_FILE, WEIGHTS_FILE = "config.json", "normalization.json", "model.pt"
 
 
-def _accepted(name: str, value, accepted) -> ValueError:
+def bad_value(name: str, value, accepted) -> ValueError:
     """A ValueError that names the bad value and what is accepted."""
     return ValueError(f"{name}={value!r}; accepted: {accepted}")
 
@@ -110,7 +103,8 @@ def _accepted(name: str, value, accepted) -> ValueError:
 # ============================================================================ configuration
 @dataclasses.dataclass
 class IntentVLAConfig:
-    """Every size and switch of IntentVLA-mini; ``variant`` picks the model (see ``VARIANTS``)."""
+    """Every size and switch of IntentVLA-mini; ``variant`` picks the model (see ``VARIANTS``).
+    The measurements behind the defaults: docs/design_notes.md."""
 
     variant: str = "intent"
     """One of VARIANTS: frame | raw_last | raw_uniform | memory | intent | oracle."""
@@ -122,11 +116,7 @@ class IntentVLAConfig:
     action_dim: int = 3
     """d_a: width of one action [target_x, target_y, grip]."""
     geometry_dim: int = 13
-    """G: width of the per-frame geometry target used only by the two geometry pretrainings
-    (toy_env.AliasedTableEnv.geometry: agent, object, place centres, gripper state). The
-    gripper state is in it because a history encoder pretrained on positions alone hardly
-    encoded the ring's colour, the one cue of a release on the far pad (0.66 -> 0.88 success
-    on MoveBlockOutAndBack, seed 0, when it was added)."""
+    """G: width of the geometry target of the two pretrainings (agent, object, places, gripper)."""
     instructions: tuple = TOY_INSTRUCTIONS
     """Instructions the word-level tokenizer is built from; the first is select_action's default."""
     num_intents: int = 4
@@ -138,9 +128,9 @@ class IntentVLAConfig:
     """r: actions executed from each chunk before replanning (1 <= r <= H)."""
     # --- current-context encoder q_psi and the shared width d
     context_encoder: str = "toy"
-    """q_psi by its name in CONTEXT_ENCODER_REGISTRY: toy (CurrentContextEncoder) or qwen3_vl (extra)."""
+    """q_psi by its name in CONTEXT_ENCODER_REGISTRY (toy: CurrentContextEncoder)."""
     context_encoder_kwargs: dict = dataclasses.field(default_factory=dict)
-    """Keyword arguments of the context encoder's factory (JSON; none for toy), e.g. model_name_or_path."""
+    """Keyword arguments of the context encoder's factory (JSON; none for toy)."""
     freeze_context_encoder: bool = False
     """Freeze q_psi; the paper trains its Qwen3-VL jointly with the policy (StarVLA's recipe)."""
     d_model: int = 64
@@ -148,17 +138,14 @@ class IntentVLAConfig:
     n_heads: int = 4
     """Attention heads everywhere (d_model and history_dim must be multiples)."""
     context_keypoints: int = 16
-    """Keypoint tokens per frame in the current-context encoder: spatial-softmax positions of
-    this many feature maps at S/2 (0: patch tokens only; see CurrentContextEncoder)."""
+    """Spatial-softmax keypoint tokens per frame in q_psi (0: patch tokens only)."""
     n_context_layers: int = 2
     """Transformer layers of the current-context encoder."""
     mlp_ratio: int = 2
     """Hidden width of every feed-forward block, as a multiple of its input width."""
     # --- history encoder g_phi and its window h_t^K
     history_encoder: str = "vggt_mini"
-    """g_phi by its name in HISTORY_ENCODER_REGISTRY: the toys vggt_mini (alternating frame-wise /
-    global attention) or cnn (keypoints), which learn the history equally fast once pretrained
-    (vggt_mini is the paper's structure); or, with the extra, timm_vit_reg or vggt."""
+    """g_phi by its name in HISTORY_ENCODER_REGISTRY (toys: vggt_mini, cnn)."""
     history_encoder_kwargs: dict = dataclasses.field(default_factory=dict)
     """Keyword arguments of the history encoder's factory (JSON; none for the toys)."""
     history_dim: int = 64
@@ -166,13 +153,13 @@ class IntentVLAConfig:
     history_image_size: int = 24
     """The history encoder sees frames average-pooled to this size (a divisor of image_size)."""
     history_patch_size: int = 4
-    """vggt_mini: pixels per patch side at history_image_size (a power of 2): 24 / 4 = 6x6 patches."""
+    """vggt_mini: pixels per patch side at history_image_size (a power of 2)."""
     history_k: int = 16
     """K: number of history frames (the paper's best K = 16)."""
     history_window: str = "last"
     """Window rule: last (t-K..t-1) | uniform (K evenly spaced in t-L..t-1) | stride | current."""
     history_span: int = 16
-    """L: the span the 'uniform' rule spreads its K frames over."""
+    """L: the span the 'uniform' rule spreads its K frames over (K <= L)."""
     history_stride: int = 2
     """Step between frames for the 'stride' rule."""
     history_include_current: bool = False
@@ -180,12 +167,9 @@ class IntentVLAConfig:
     history_frame_layers: int = 1
     """vggt_mini: frame-wise attention layers over [camera, registers, patches] of one frame."""
     history_mix_layers: int = 2
-    """Cross-frame layers (vggt_mini: global+frame-wise pairs; cnn: temporal transformer layers)."""
+    """Cross-frame layers (vggt_mini: global + frame-wise pairs; cnn: temporal layers)."""
     freeze_history_encoder: bool = True
-    """Freeze g_phi (after pretrain_history_encoder) as the paper freezes VGGT; False trains it
-    jointly from scratch. Measured (benchmarks/history_learnability.py, 200 demos, 2 seeds):
-    pretrained + frozen beat frame-only's held-out loss from step 100-200 on; joint training
-    tracked frame-only for 600 steps at 5-8x the wall time per step."""
+    """Freeze g_phi after its geometry pretraining, as the paper freezes VGGT."""
     use_intent_token: bool = True
     """Append e_t to the context (False: the 'fusion only' ablation)."""
     gate_init: float = 0.0
@@ -215,74 +199,61 @@ class IntentVLAConfig:
     """GR00T's noise_s: u is capped at it and s = (cap - u) / cap."""
     # --- where it runs (the one place device and precision are chosen)
     device: str = "cpu"
-    """torch device of the weights and batches: cpu | cuda | cuda:N; the policy moves there when built."""
+    """torch device of the weights and batches: cpu | cuda | cuda:N."""
     autocast_dtype: str = "none"
-    """Mixed precision of every forward pass: none | bf16 (torch.autocast; trained weights stay
-    float32, frozen full-size backbones are loaded in bfloat16)."""
+    """Mixed precision of every forward pass: none | bf16 (trained weights stay float32)."""
+
+    # smallest accepted value of each integer field (1 where not listed)
+    _INT_MINIMUM = {"context_keypoints": 0, "memory_length": 2, "image_size": 16,
+                    "history_image_size": 8, "history_patch_size": 2}
 
     def __post_init__(self):
         self.instructions = tuple(self.instructions)
-        if self.variant not in VARIANTS:
-            raise _accepted("variant", self.variant, VARIANTS)
-        for field, registry in (("context_encoder", CONTEXT_ENCODER_REGISTRY),
-                                ("history_encoder", HISTORY_ENCODER_REGISTRY)):
-            if getattr(self, field) not in registry:
-                raise _accepted(field, getattr(self, field), f"a registered name {tuple(registry)}")
-            kwargs = getattr(self, field + "_kwargs")
-            try:
-                json.dumps(kwargs)
-                ok = isinstance(kwargs, dict) and all(isinstance(k, str) for k in kwargs)
-            except (TypeError, ValueError):
-                ok = False
-            if not ok:
-                raise _accepted(field + "_kwargs", kwargs, "a JSON object (dict with str keys and JSON values)")
-        if self.autocast_dtype not in AUTOCAST_DTYPES:
-            raise _accepted("autocast_dtype", self.autocast_dtype, AUTOCAST_DTYPES)
-        try:
-            if not isinstance(self.device, str):
-                raise TypeError
-            torch.device(self.device)
-        except (RuntimeError, TypeError):
-            raise _accepted("device", self.device, "a torch device string: cpu, cuda, cuda:N") from None
-        if self.history_window not in WINDOW_RULES:
-            raise _accepted("history_window", self.history_window, WINDOW_RULES)
-        positive = ("proprio_dim", "action_dim", "geometry_dim", "num_intents", "chunk_size",
-                    "d_model", "n_heads", "n_context_layers", "mlp_ratio", "history_dim",
-                    "history_k", "history_span", "history_stride", "history_frame_layers",
-                    "history_mix_layers", "raw_k", "raw_span", "n_dit_layers", "flow_repeats",
-                    "num_inference_steps")
-        for name in positive:
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise _accepted(name, value, "an integer >= 1")
-        if not isinstance(self.context_keypoints, int) or self.context_keypoints < 0:
-            raise _accepted("context_keypoints", self.context_keypoints, "an integer >= 0")
-        if not isinstance(self.n_action_steps, int) or not 1 <= self.n_action_steps <= self.chunk_size:
-            raise _accepted("n_action_steps", self.n_action_steps,
+        for f in dataclasses.fields(self):  # each field on its own: type and range
+            value, low = getattr(self, f.name), self._INT_MINIMUM.get(f.name, 1)
+            if f.type == "int" and (not isinstance(value, int) or isinstance(value, bool) or value < low):
+                raise bad_value(f.name, value, f"an integer >= {low}")
+            if f.type == "float" and not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise bad_value(f.name, value, "a finite number")
+            if f.type == "bool" and not isinstance(value, bool):
+                raise bad_value(f.name, value, "True or False")
+        choices = {"variant": VARIANTS, "history_window": WINDOW_RULES, "autocast_dtype": AUTOCAST_DTYPES,
+                   "context_encoder": CONTEXT_ENCODER_REGISTRY, "history_encoder": HISTORY_ENCODER_REGISTRY}
+        for name, accepted in choices.items():
+            if getattr(self, name) not in accepted:
+                what = f"a registered name {tuple(accepted)}" if isinstance(accepted, dict) else accepted
+                raise bad_value(name, getattr(self, name), what)
+        for name in ("context_encoder_kwargs", "history_encoder_kwargs"):
+            if not _is_json_object(getattr(self, name)):
+                raise bad_value(name, getattr(self, name), "a JSON object (dict with str keys and JSON values)")
+        if not isinstance(self.device, str) or not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise bad_value("device", self.device, "a torch device string: cpu, cuda, cuda:N")
+        if not all(isinstance(s, str) and s.strip() for s in self.instructions) or not self.instructions:
+            raise bad_value("instructions", self.instructions, "a non-empty list of non-empty strings")
+        self._check_across_fields()
+
+    def _check_across_fields(self) -> None:
+        """The rules that tie one field to another."""
+        if self.n_action_steps > self.chunk_size:
+            raise bad_value("n_action_steps", self.n_action_steps,
                             f"an integer r with 1 <= r <= chunk_size H = {self.chunk_size}")
-        if not isinstance(self.image_size, int) or self.image_size < 16 or self.image_size % 8:
-            raise _accepted("image_size", self.image_size, "a multiple of 8, >= 16")
+        if self.image_size % 8:
+            raise bad_value("image_size", self.image_size, "a multiple of 8, >= 16")
         hs, ps = self.history_image_size, self.history_patch_size
-        if not isinstance(hs, int) or hs < 8 or hs % 4 or self.image_size % hs:
-            raise _accepted("history_image_size", hs,
-                            f"a multiple of 4, >= 8, dividing image_size = {self.image_size}")
-        if not isinstance(ps, int) or ps < 2 or ps & (ps - 1) or hs % ps:
-            raise _accepted("history_patch_size", ps, f"a power of 2 >= 2 dividing history_image_size = {hs}")
+        if hs % 4 or self.image_size % hs:
+            raise bad_value("history_image_size", hs, f"a multiple of 4, >= 8, dividing image_size = {self.image_size}")
+        if ps & (ps - 1) or hs % ps:
+            raise bad_value("history_patch_size", ps, f"a power of 2 >= 2 dividing history_image_size = {hs}")
         for name in ("d_model", "history_dim"):
             if getattr(self, name) % self.n_heads:
-                raise _accepted(name, getattr(self, name), f"a multiple of n_heads = {self.n_heads}")
+                raise bad_value(name, getattr(self, name), f"a multiple of n_heads = {self.n_heads}")
         if self.history_window == "uniform" and self.history_k > self.history_span:
-            raise _accepted("history_k", self.history_k,
-                            f"<= history_span = {self.history_span} for the 'uniform' rule")
+            raise bad_value("history_k", self.history_k, f"<= history_span = {self.history_span} for the 'uniform' rule")
         if self.variant == "raw_uniform" and self.raw_k > self.raw_span:
-            raise _accepted("raw_k", self.raw_k, f"<= raw_span = {self.raw_span}")
-        if not isinstance(self.memory_length, int) or self.memory_length < 2:
-            raise _accepted("memory_length", self.memory_length, "an integer >= 2")
+            raise bad_value("raw_k", self.raw_k, f"<= raw_span = {self.raw_span}")
         if self.variant == "memory" and not self.freeze_history_encoder:
-            raise _accepted("freeze_history_encoder", False,
+            raise bad_value("freeze_history_encoder", False,
                             "True for the memory variant (its bank holds precomputed entries)")
-        if not self.instructions or not all(isinstance(s, str) and s.strip() for s in self.instructions):
-            raise _accepted("instructions", self.instructions, "a non-empty list of non-empty strings")
         if not 0.0 < self.flow_s_cap <= 1.0 or self.flow_beta_alpha <= 0 or self.flow_beta_beta <= 0:
             raise ValueError(f"flow_s_cap={self.flow_s_cap}, flow_beta_alpha={self.flow_beta_alpha}, "
                              f"flow_beta_beta={self.flow_beta_beta}; accepted: 0 < cap <= 1, alpha, beta > 0")
@@ -318,6 +289,14 @@ class IntentVLAConfig:
         return cls(**d)
 
 
+def _is_json_object(value) -> bool:
+    try:
+        json.dumps(value)
+    except (TypeError, ValueError):
+        return False
+    return isinstance(value, dict) and all(isinstance(k, str) for k in value)
+
+
 # ============================================================================ history windows
 @dataclasses.dataclass(frozen=True)
 class WindowSpec:
@@ -341,14 +320,14 @@ class WindowSpec:
     def offsets(self) -> np.ndarray:
         k = self.k
         if self.rule not in WINDOW_RULES:
-            raise _accepted("window rule", self.rule, WINDOW_RULES)
+            raise bad_value("window rule", self.rule, WINDOW_RULES)
         if k < 1:
-            raise _accepted("K", k, "an integer >= 1")
+            raise bad_value("K", k, "an integer >= 1")
         if self.rule == "last":
             off = -np.arange(k, 0, -1)
         elif self.rule == "uniform":
             if k > self.span:
-                raise _accepted("K", k, f"<= span L = {self.span} for the 'uniform' rule")
+                raise bad_value("K", k, f"<= span L = {self.span} for the 'uniform' rule")
             off = -np.round(np.linspace(self.span, 1, k)).astype(np.int64)
         elif self.rule == "stride":
             off = -(1 + self.stride * np.arange(k - 1, -1, -1))
@@ -406,7 +385,8 @@ def chunk_indices(episode: np.ndarray, step: np.ndarray, horizon: int) -> np.nda
     return np.minimum(idx, end[:, None])
 
 
-# ============================================================================ small pieces
+
+# ============================================================================ layers
 class WordTokenizer:
     """Word-level tokenizer built from instruction strings: ids 0 <pad>, 1 <unk>, then words."""
 
@@ -493,52 +473,31 @@ def conv_stem(channels: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def _param(*shape: int, std: float = 0.02) -> nn.Parameter:
+def learned_embedding(*shape: int, std: float = 0.02) -> nn.Parameter:
+    """A learned table (position, slot or token-type embedding), initialised N(0, std^2)."""
     return nn.Parameter(torch.randn(*shape) * std)
 
 
 def sincos_2d(side: int, dim: int) -> Tensor:
     """Fixed 2D sin-cos position embedding (1, side*side, dim), as MAE / ViT use: half the
-    channels encode the row, half the column. Measured here: with only a small learned position
-    embedding, vggt_mini's camera token did not learn the agent or block position in 300
-    single-frame pretraining steps (R^2 ~ 0); with this added it did (R^2 0.5-0.97 by step 240)."""
+    channels encode the row, half the column. Why: without it vggt_mini's camera token did not
+    learn where things are (docs/design_notes.md, "Position embeddings")."""
     coords = torch.arange(side, dtype=torch.float32)
     rows = sinusoidal_embedding(coords, dim // 2, max_period=100.0)
     cols = sinusoidal_embedding(coords, dim - dim // 2, max_period=100.0)
     return torch.cat([rows[:, None].expand(side, side, -1), cols[None].expand(side, side, -1)], -1).reshape(1, side * side, dim)
 
 
-def prepare_images(images, image_size: int, name: str = "images", lead_dims: int = 1) -> Tensor:
-    """Check and convert frames: uint8 (..., S, S, 3) -> float (..., 3, S, S) in [0, 1]; float
-    (..., 3, S, S) passes through, checked (finite). ``lead_dims`` leading dims, e.g. 1 for
-    (N, ...), 2 for (B, K, ...). Anything else raises ValueError naming what was given."""
-    S = image_size
-    x = images if isinstance(images, Tensor) else torch.as_tensor(np.asarray(images))
-    shape = tuple(x.shape)
-    lead = "N, " * lead_dims
-    accepted = f"uint8 images shaped ({lead}{S}, {S}, 3) or float images shaped ({lead}3, {S}, {S}) in [0, 1]"
-    if x.dtype == torch.uint8:
-        if x.dim() != lead_dims + 3 or shape[-3:] != (S, S, 3):
-            raise ValueError(f"{name}: got uint8 shape {shape}; accepted: {accepted}")
-        # contiguous before float: a channels-last float copy makes the small convs slower
-        return x.movedim(-1, -3).contiguous().float().div_(255.0)
-    if x.is_floating_point():
-        if x.dim() != lead_dims + 3 or shape[-3:] != (3, S, S):
-            raise ValueError(f"{name}: got float shape {shape}; accepted: {accepted}")
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError(f"{name}: contains NaN or inf; accepted: finite values in [0, 1]")
-        return x.float()
-    raise ValueError(f"{name}: got dtype {x.dtype}; accepted: {accepted}")
 
+class SpatialSoftmax(nn.Module):
+    """Keypoints: per channel, the softmax-weighted mean pixel position (x, y) in [-1, 1]."""
 
-def check_finite(x, name: str, shape: tuple) -> Tensor:
-    """x as a float32 tensor of exactly ``shape`` with no NaN/inf, else ValueError."""
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x, dtype=torch.float32)
-    if tuple(t.shape) != tuple(shape):
-        raise ValueError(f"{name}: got shape {tuple(t.shape)}; accepted: {tuple(shape)}")
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name}: contains NaN or inf; accepted: finite values")
-    return t
+    def forward(self, x: Tensor) -> Tensor:
+        b, c, h, w = x.shape
+        attn = x.flatten(2).softmax(-1).view(b, c, h, w)
+        ys = torch.linspace(-1, 1, h, device=x.device)
+        xs = torch.linspace(-1, 1, w, device=x.device)
+        return torch.cat([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], 1)  # (b, 2c)
 
 
 # ============================================================================ q_psi
@@ -552,11 +511,9 @@ class CurrentContextEncoder(nn.Module):
     baselines), each frame marked by a learned slot embedding.
     Each frame also gives ``context_keypoints`` keypoint tokens (robomimic / diffusion_policy's
     spatial-softmax readout): the softmax-weighted mean position of each of n feature maps at
-    S/2, embedded by a small MLP plus a keypoint id. Why: a pretrained VLM localises objects
-    out of the box, a small CNN from scratch does not; measured here (regressing agent and
-    block position from the image, 400 steps), the 6 x 6 patch tokens alone stayed at chance
-    (8 px block error), with keypoints at gain 1 the error fell to 1.3 px only after 600
-    steps, at gain 10 to 0.6 px by step 400; a policy without them missed most grasps.
+    S/2, embedded by a small MLP plus a keypoint id. Why: a pretrained VLM localises objects out
+    of the box, a small CNN from scratch does not, and a grasp needs the block within ~2 px
+    (docs/design_notes.md, "Keypoint tokens").
     Token order: [past frames' (image, keypoint) tokens (oldest first), current frame's, words,
     proprio].
     """
@@ -573,12 +530,12 @@ class CurrentContextEncoder(nn.Module):
             self.keypoint_maps = nn.Conv2d(32, self.n_keypoints, 3, padding=1)  # at S/2
             self.keypoints = SpatialSoftmax()
             self.keypoint_mlp = nn.Sequential(nn.Linear(2, d), nn.GELU(), nn.Linear(d, d))
-            self.keypoint_id = _param(1, self.n_keypoints, d)
-        self.image_pos = _param(1, (cfg.image_size // 8) ** 2, d)  # learned, on top of:
+            self.keypoint_id = learned_embedding(1, self.n_keypoints, d)
+        self.image_pos = learned_embedding(1, (cfg.image_size // 8) ** 2, d)  # learned, on top of:
         self.register_buffer("image_sincos", sincos_2d(cfg.image_size // 8, d), persistent=False)
-        self.frame_slot = _param(n_extra_frames + 1, 1, d)  # last slot = the current frame
+        self.frame_slot = learned_embedding(n_extra_frames + 1, 1, d)  # last slot = the current frame
         self.word_emb = nn.Embedding(vocab_size, d)
-        self.word_pos = _param(1, text_len, d)
+        self.word_pos = learned_embedding(1, text_len, d)
         self.proprio = nn.Linear(cfg.proprio_dim, d)
         self.blocks = nn.ModuleList(TransformerBlock(d, cfg.n_heads, cfg.mlp_ratio)
                                     for _ in range(cfg.n_context_layers))
@@ -611,6 +568,7 @@ class CurrentContextEncoder(nn.Module):
         return self.norm(x), mask
 
 
+
 # ============================================================================ g_phi
 class HistoryEncoder(nn.Module):
     """Base of g_phi: U_t = g_phi(h_t^K) in R^{5K x d_h} (paper Eq. 4).
@@ -629,7 +587,7 @@ class HistoryEncoder(nn.Module):
         self.config = cfg
         d_h = cfg.history_dim
         self.pool = cfg.image_size // cfg.history_image_size
-        self.frame_pos = _param(cfg.encoder_window().n_frames, 1, d_h)  # window position, oldest = 0
+        self.frame_pos = learned_embedding(cfg.encoder_window().n_frames, 1, d_h)  # window position, oldest = 0
         self.camera_head = nn.Linear(d_h, cfg.geometry_dim)  # camera token -> its frame's geometry
         self.register_head = nn.Linear(N_REGISTERS * d_h, cfg.geometry_dim)  # registers -> change
         # How many pretraining steps this encoder has seen (saved with the weights; 0 = never).
@@ -677,10 +635,10 @@ class VGGTMiniEncoder(HistoryEncoder):
         n_down = cfg.history_patch_size.bit_length() - 1
         self.stem = conv_stem((3,) + (32,) * (n_down - 1) + (d_h,))  # 24 px, patch 4 -> 6 x 6 patches
         side = cfg.history_image_size // cfg.history_patch_size
-        self.patch_pos = _param(1, side * side, d_h)  # learned, on top of:
+        self.patch_pos = learned_embedding(1, side * side, d_h)  # learned, on top of:
         self.register_buffer("patch_sincos", sincos_2d(side, d_h), persistent=False)
-        self.special = _param(1, N_SPECIAL, d_h)  # [camera, register x4]
-        self.slot = _param(2, N_SPECIAL, d_h)  # slot 0: first frame of the window; slot 1: others
+        self.special = learned_embedding(1, N_SPECIAL, d_h)  # [camera, register x4]
+        self.slot = learned_embedding(2, N_SPECIAL, d_h)  # slot 0: first frame of the window; slot 1: others
         self.frame_blocks = nn.ModuleList(TransformerBlock(d_h, cfg.n_heads, cfg.mlp_ratio)
                                           for _ in range(cfg.history_frame_layers))
         self.global_mix = nn.ModuleList(TransformerBlock(d_h, cfg.n_heads, cfg.mlp_ratio)
@@ -706,17 +664,6 @@ class VGGTMiniEncoder(HistoryEncoder):
         return self.norm(x.reshape(b, k * n, d))
 
 
-class SpatialSoftmax(nn.Module):
-    """Keypoints: per channel, the softmax-weighted mean pixel position (x, y) in [-1, 1]."""
-
-    def forward(self, x: Tensor) -> Tensor:
-        b, c, h, w = x.shape
-        attn = x.flatten(2).softmax(-1).view(b, c, h, w)
-        ys = torch.linspace(-1, 1, h, device=x.device)
-        xs = torch.linspace(-1, 1, w, device=x.device)
-        return torch.cat([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], 1)  # (b, 2c)
-
-
 class CNNHistoryEncoder(HistoryEncoder):
     """g_phi, kind ``cnn``: a per-frame CNN with a keypoint (spatial-softmax) readout that makes
     the 5 tokens of each frame, then a temporal mixing transformer over the 5K tokens."""
@@ -732,7 +679,7 @@ class CNNHistoryEncoder(HistoryEncoder):
         self.keypoints = SpatialSoftmax()
         self.to_tokens = nn.Sequential(nn.Linear(2 * self.N_KEYPOINTS, 4 * d_h), nn.GELU(),
                                        nn.Linear(4 * d_h, N_SPECIAL * d_h))
-        self.token_type = _param(1, 1, N_SPECIAL, d_h)  # camera vs register identity
+        self.token_type = learned_embedding(1, 1, N_SPECIAL, d_h)  # camera vs register identity
         self.blocks = nn.ModuleList(TransformerBlock(d_h, cfg.n_heads, cfg.mlp_ratio)
                                     for _ in range(cfg.history_mix_layers))
         self.norm = nn.LayerNorm(d_h)
@@ -749,32 +696,33 @@ class CNNHistoryEncoder(HistoryEncoder):
         return self.norm(x)
 
 
+
 # ============================================================================ encoder hooks
 # The toy q_psi and g_phi are entries of two registries (name -> factory), so that full-size
 # backbones plug in by name (config.context_encoder / history_encoder, their *_kwargs) without
-# touching the rest of the model. The adapters over real libraries live in
-# intentvla_backbones.py and need the optional extra (pip install -r requirements-backbones.txt).
+# touching the rest of the model. Adapters over real libraries register themselves here with
+# register_context_encoder / register_history_encoder when their module is imported.
 #
-# Context-encoder protocol (q_psi), what IntentVLAPolicy relies on:
+# Context-encoder protocol (q_psi), what IntentVLA relies on:
 #     factory(cfg, n_extra_frames, **kwargs) -> nn.Module  (n_extra_frames > 0: raw_* variants)
 #     forward(image (B,3,S,S) float in [0,1], text_ids (B,T) long, proprio (B,P) normalised,
 #             extra_images (B,n_extra_frames,3,S,S) or None)
 #         -> F_t (B, N, d) with d = config.d_model, and its padding mask (B, N) bool (True =
 #            padding) or None. N is free.
 #     optional tokenize(texts: list[str]) -> (len(texts), T) long and vocab_size: int, when the
-#         encoder has its own tokenizer (instructions then reach it as its own token ids);
-#         without them the policy's word-level tokenizer over config.instructions is used.
+#         encoder has its own tokenizer; without them the policy's word-level tokenizer over
+#         config.instructions is used.
 # History-encoder protocol (g_phi):
 #     factory(cfg, **kwargs) -> nn.Module
 #     forward(frames (B,K,3,S,S) float in [0,1], oldest first) -> U_t (B, 5K, d_h), per frame its
 #         camera token then its 4 register tokens, d_h = config.history_dim.
 #     optional per-frame split, encode_frames(frames (N,3,S,S)) -> (N, 5, d_h) and
 #         mix(tokens (B,K,5,d_h)) -> U_t (see HistoryEncoder): lets a frozen encoder run once per
-#         dataset frame (cached) and is needed by the memory variant and the geometry
-#         pretraining. Without it (vggt: its global attention makes every frame's tokens depend
-#         on the whole window) the encoder runs on the window's frames for every sample.
-# IntentVLAPolicy runs both once on a dummy input when built, so that a wrong width or token
-# count fails there with a message naming expected and got (``check_encoders``).
+#         dataset frame (cached); needed by the memory variant and the geometry pretraining.
+#         Without it (e.g. VGGT, whose global attention makes every frame's tokens depend on the
+#         whole window) the encoder runs on the window's frames for every sample.
+# A policy runs both once on a dummy input when it is built (``check_encoders``), so that a
+# wrong width or token count fails there with a message naming expected and got.
 CONTEXT_ENCODER_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
 HISTORY_ENCODER_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
 
@@ -782,7 +730,7 @@ HISTORY_ENCODER_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
 def _register(registry: dict, kind: str, name: str, factory: Callable | None, replace: bool):
     def add(fn: Callable) -> Callable:
         if not isinstance(name, str) or not name:
-            raise _accepted(f"{kind} name", name, "a non-empty string")
+            raise bad_value(f"{kind} name", name, "a non-empty string")
         if name in registry and not replace:
             raise ValueError(f"{kind} {name!r} is already registered (pass replace=True to override); "
                              f"registered: {tuple(registry)}")
@@ -801,22 +749,14 @@ def register_history_encoder(name: str, factory: Callable | None = None, replace
     return _register(HISTORY_ENCODER_REGISTRY, "history encoder", name, factory, replace)
 
 
-def _lookup(registry: dict, field: str, name: str) -> Callable:
-    if name not in registry:
-        raise _accepted(field, name, f"a registered name {tuple(registry)}")
-    return registry[name]
-
-
 def build_context_encoder(cfg: IntentVLAConfig, n_extra_frames: int = 0) -> nn.Module:
     """q_psi named by config.context_encoder, built with config.context_encoder_kwargs."""
-    factory = _lookup(CONTEXT_ENCODER_REGISTRY, "context_encoder", cfg.context_encoder)
-    return factory(cfg, n_extra_frames, **cfg.context_encoder_kwargs)
+    return CONTEXT_ENCODER_REGISTRY[cfg.context_encoder](cfg, n_extra_frames, **cfg.context_encoder_kwargs)
 
 
 def build_history_encoder(cfg: IntentVLAConfig) -> nn.Module:
     """g_phi named by config.history_encoder, built with config.history_encoder_kwargs."""
-    factory = _lookup(HISTORY_ENCODER_REGISTRY, "history_encoder", cfg.history_encoder)
-    return factory(cfg, **cfg.history_encoder_kwargs)
+    return HISTORY_ENCODER_REGISTRY[cfg.history_encoder](cfg, **cfg.history_encoder_kwargs)
 
 
 def is_per_frame(encoder: nn.Module) -> bool:
@@ -824,32 +764,60 @@ def is_per_frame(encoder: nn.Module) -> bool:
     return callable(getattr(encoder, "encode_frames", None)) and callable(getattr(encoder, "mix", None))
 
 
-def _toy(cls, field: str, with_extra: bool):
+def _toy(cls, field: str, with_tokenizer: bool):
     def factory(cfg, *args, **kwargs):
         if kwargs:
-            raise _accepted(field, kwargs, f"{{}} for the toy {cls.__name__} (its sizes are config fields)")
-        if with_extra:
+            raise bad_value(field, kwargs, f"{{}} for the toy {cls.__name__} (its sizes are config fields)")
+        if with_tokenizer:
             tok = WordTokenizer(cfg.instructions)
             return cls(cfg, len(tok.vocab), tok.max_len, *args)
         return cls(cfg, *args)
     return factory
 
 
-def _adapter(class_name: str):
-    """A factory that imports intentvla_backbones (and through it the extra) only when called."""
-    def factory(cfg, *args, **kwargs):
-        import intentvla_backbones
-        return getattr(intentvla_backbones, class_name)(cfg, *args, **kwargs)
-    factory.__name__ = class_name
-    return factory
-
-
 register_context_encoder("toy", _toy(CurrentContextEncoder, "context_encoder_kwargs", True))
-register_context_encoder("qwen3_vl", _adapter("Qwen3VLContextEncoder"))
 register_history_encoder("vggt_mini", _toy(VGGTMiniEncoder, "history_encoder_kwargs", False))
 register_history_encoder("cnn", _toy(CNNHistoryEncoder, "history_encoder_kwargs", False))
-register_history_encoder("timm_vit_reg", _adapter("TimmViTRegHistoryEncoder"))
-register_history_encoder("vggt", _adapter("VGGTHistoryEncoder"))
+
+
+@torch.no_grad()
+def check_encoders(net: "IntentVLA", text_ids: Tensor) -> None:
+    """Run q_psi and g_phi once on a dummy input of batch 1 and check what they give against what
+    the rest of the network was built for (d_model; 5 tokens of width history_dim per frame), so
+    that a plugged encoder of the wrong size fails when the policy is built, naming expected and
+    got. ``text_ids`` (1, T): the default instruction, tokenised."""
+    cfg, dev = net.config, text_ids.device
+    s, k_raw = cfg.image_size, cfg.variant_window().n_frames if cfg.variant in RAW_VARIANTS else 0
+    extra = torch.zeros(1, k_raw, 3, s, s, device=dev) if k_raw else None
+    out = net.context_encoder(torch.zeros(1, 3, s, s, device=dev), text_ids,
+                              torch.zeros(1, cfg.proprio_dim, device=dev), extra)
+    feats, mask = out if isinstance(out, tuple) and len(out) == 2 else (out, None)
+    got = tuple(feats.shape) if isinstance(feats, Tensor) else type(out).__name__
+    if not isinstance(feats, Tensor) or feats.dim() != 3 or got[0] != 1 or got[2] != cfg.d_model:
+        raise ValueError(f"context encoder {cfg.context_encoder!r}: F_t has shape {got}; "
+                         f"expected (1, N, d_model = {cfg.d_model}) and a padding mask or None "
+                         "(set d_model to its width, or make it project to d_model)")
+    if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool
+                             or tuple(mask.shape) != got[:2]):
+        shown = f"{tuple(mask.shape)} {mask.dtype}" if isinstance(mask, Tensor) else type(mask).__name__
+        raise ValueError(f"context encoder {cfg.context_encoder!r}: its padding mask is {shown}; "
+                         f"expected a bool tensor {got[:2]} (True = padding) or None")
+    enc = net.history_encoder
+    if enc is None:
+        return
+    k = cfg.encoder_window().n_frames
+    want = (1, N_SPECIAL * k, cfg.history_dim)
+    u = enc(torch.zeros(1, k, 3, s, s, device=dev))
+    got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+    if got != want:
+        raise ValueError(f"history encoder {cfg.history_encoder!r}: U_t has shape {got} for K = {k} "
+                         f"frames; expected (1, 5K, history_dim) = {want} (1 camera + 4 register "
+                         "tokens per frame)")
+    if is_per_frame(enc):
+        got = tuple(enc.encode_frames(torch.zeros(k, 3, s, s, device=dev)).shape)
+        if got != (k, N_SPECIAL, cfg.history_dim):
+            raise ValueError(f"history encoder {cfg.history_encoder!r}: encode_frames gives {got} for "
+                             f"{k} frames; expected {(k, N_SPECIAL, cfg.history_dim)}")
 
 
 # ============================================================================ fusion
@@ -978,7 +946,7 @@ class ActionEncoder(nn.Module):
     def __init__(self, action_dim: int, d: int, horizon: int):
         super().__init__()
         self.W1, self.W2, self.W3 = nn.Linear(action_dim, d), nn.Linear(2 * d, d), nn.Linear(d, d)
-        self.pos = _param(1, horizon, d)
+        self.pos = learned_embedding(1, horizon, d)
 
     def forward(self, x: Tensor, s: Tensor) -> Tensor:
         phi = sinusoidal_embedding(1000 * s, self.W3.out_features)[:, None].expand(-1, x.shape[1], -1)
@@ -1082,7 +1050,163 @@ def euler_sample(velocity_fn: Callable[[Tensor, Tensor], Tensor], x0: Tensor, n_
     return x
 
 
+# ============================================================================ the network
+def append_token(feats: Tensor, mask: Tensor | None, token: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """[feats ; token] along the token axis, and the padding mask grown by one (not padding)."""
+    if token is None:
+        return feats, mask
+    return torch.cat([feats, token], 1), None if mask is None else F.pad(mask, (0, 1), value=False)
+
+
+class IntentVLA(nn.Module):
+    """IntentVLA-mini and its baselines as one network; ``config.variant`` picks the context.
+
+    ``forward(batch)`` returns L_flow and ``sample(batch, n)`` draws chunks. The batch is the
+    network's own: already checked and normalised by ``IntentVLAPolicy`` (the public boundary),
+    all tensors on the network's device and sharing the batch size B:
+      image            (B,3,S,S) float in [0,1]      the current frame o_t
+      instruction_ids  (B,T) long                    the instruction l, tokenised
+      proprio          (B,P) float, normalised
+      actions          (B,H,d_a) normalised to [-1,1] the target chunk tau_t (forward only)
+      flow_noise       (B*repeats,H,d_a), flow_time (B*repeats,)   eps and s (forward only)
+      history_tokens   (B,K',5,d_h): cached per-frame tokens of the window (intent, frozen
+                       per-frame g_phi), or
+      history_images   (B,K',3,S,S): the window frames (raw_last / raw_uniform; intent)
+      memory_tokens    (B,L,5,d_h), memory_age (B,L) long, memory_mask (B,L) bool (memory)
+      intent           (B,) long, the true intent (oracle)
+    """
+
+    def __init__(self, cfg: IntentVLAConfig):
+        super().__init__()
+        self.config = cfg
+        window = cfg.variant_window()
+        self.context_encoder = build_context_encoder(cfg, window.n_frames if cfg.variant in RAW_VARIANTS else 0)
+        self.history_encoder = build_history_encoder(cfg) if cfg.variant in ("intent", "memory") else None
+        if cfg.variant == "memory" and not is_per_frame(self.history_encoder):
+            raise bad_value("history_encoder", cfg.history_encoder, "one with per-frame tokens "
+                            "(encode_frames, mix) for the memory variant, whose bank holds them")
+        if cfg.variant == "intent":
+            self.history_projection = HistoryProjection(cfg.history_dim, cfg.d_model)
+            self.fusion = GatedCrossAttentionFusion(cfg.d_model, cfg.n_heads, cfg.gate_init)
+        if cfg.variant == "memory":
+            self.memory_reader = GatedMemoryReader(cfg.history_dim, cfg.d_model, cfg.n_heads)
+        if cfg.variant == "oracle":
+            self.intent_embedding = nn.Embedding(cfg.num_intents, cfg.d_model)
+        self.action_head = FlowMatchingActionHead(cfg)
+        self.apply_freeze()
+
+    def apply_freeze(self) -> None:
+        """requires_grad off for the encoders the config freezes (g_phi by default, as the paper)."""
+        if self.history_encoder is not None:
+            self.history_encoder.requires_grad_(not self.config.freeze_history_encoder)
+        self.context_encoder.requires_grad_(not self.config.freeze_context_encoder)
+
+    def train(self, mode: bool = True) -> "IntentVLA":
+        """As nn.Module.train, but frozen encoders stay in eval mode (no dropout or norm-statistic
+        updates inside a frozen backbone)."""
+        super().train(mode)
+        for enc, frozen in ((self.context_encoder, self.config.freeze_context_encoder),
+                            (self.history_encoder, self.config.freeze_history_encoder)):
+            if enc is not None and frozen:
+                enc.eval()
+        return self
+
+    def encode_history(self, batch: dict) -> Tensor:
+        """U_t = g_phi(h_t^K) (B, 5K', d_h): from cached per-frame tokens (only ``mix`` runs) or
+        from the window frames."""
+        enc = self.history_encoder
+        with torch.set_grad_enabled(not self.config.freeze_history_encoder and torch.is_grad_enabled()):
+            if "history_tokens" in batch:
+                return enc.mix(batch["history_tokens"])
+            frames = batch["history_images"]
+            if not is_per_frame(enc):
+                return enc(frames)
+            b, k = frames.shape[:2]
+            return enc.mix(enc.encode_frames(frames.flatten(0, 1)).view(b, k, N_SPECIAL, -1))
+
+    def encode_context(self, batch: dict) -> tuple[Tensor, Tensor | None]:
+        """The context C_t (B, N_c, d) the action head attends to, and its padding mask or None.
+
+            frame, raw_*:  C_t = F_t = q_psi(o_t, l)          (raw_*: past frames as image tokens)
+            intent:        C_t = [F'_t ; e_t]                 (Eq. 7; F'_t alone without e_t)
+            memory:        C_t = gated read of a memory bank by F_t
+            oracle:        C_t = [F_t ; embed(true intent)]
+        """
+        cfg = self.config
+        raw = batch["history_images"] if cfg.variant in RAW_VARIANTS else None
+        feats, mask = self.context_encoder(batch["image"], batch["instruction_ids"], batch["proprio"], raw)
+        if cfg.variant == "intent":
+            u_tilde, e = self.history_projection(self.encode_history(batch))  # Eqs. 4-5
+            feats = self.fusion(feats, u_tilde)  # Eq. 6: F'_t
+            return append_token(feats, mask, e if cfg.use_intent_token else None)  # Eq. 7
+        if cfg.variant == "memory":
+            bank = (batch["memory_tokens"], batch["memory_age"], batch["memory_mask"])
+            return self.memory_reader(feats, *bank), mask
+        if cfg.variant == "oracle":
+            return append_token(feats, mask, self.intent_embedding(batch["intent"])[:, None])
+        return feats, mask
+
+    def forward(self, batch: dict) -> Tensor:
+        """L_flow on one batch: X_s = (1 - s) eps + s tau, V_theta(X_s, s | C_t) against tau - eps."""
+        context, mask = self.encode_context(batch)
+        proprio, actions = batch["proprio"], batch["actions"]
+        repeats = self.config.flow_repeats
+        if repeats > 1:  # StarVLA's repeated diffusion steps: more (eps, s) per context
+            context, proprio, actions = (x.repeat_interleave(repeats, 0) for x in (context, proprio, actions))
+            mask = None if mask is None else mask.repeat_interleave(repeats, 0)
+        noise, s = batch["flow_noise"], batch["flow_time"]
+        velocity = self.action_head(flow_interpolate(noise, actions, s), s, context, mask, proprio)
+        return flow_matching_loss(velocity.float(), actions, noise)
+
+    @torch.no_grad()
+    def sample(self, batch: dict, n: int) -> Tensor:
+        """n chunks per row, (B, n, H, d_a) in normalised units: Euler steps from eps ~ N(0, I),
+        the context computed once and shared by the n samples."""
+        cfg = self.config
+        context, mask = self.encode_context(batch)
+        b = context.shape[0]
+        context, proprio = context.repeat_interleave(n, 0), batch["proprio"].repeat_interleave(n, 0)
+        mask = None if mask is None else mask.repeat_interleave(n, 0)
+        x0 = torch.randn(b * n, cfg.chunk_size, cfg.action_dim, device=context.device)
+        velocity = lambda x, s: self.action_head(x, s, context, mask, proprio).float()  # noqa: E731
+        return euler_sample(velocity, x0, cfg.num_inference_steps).view(b, n, cfg.chunk_size, cfg.action_dim)
+
+
+
 # ============================================================================ the policy
+def prepare_images(images, image_size: int, name: str = "images", lead_dims: int = 1) -> Tensor:
+    """Check and convert frames: uint8 (..., S, S, 3) -> float (..., 3, S, S) in [0, 1]; float
+    (..., 3, S, S) passes through, checked (finite). ``lead_dims`` leading dims, e.g. 1 for
+    (N, ...), 2 for (B, K, ...). Anything else raises ValueError naming what was given."""
+    S = image_size
+    x = images if isinstance(images, Tensor) else torch.as_tensor(np.asarray(images))
+    shape = tuple(x.shape)
+    lead = "N, " * lead_dims
+    accepted = f"uint8 images shaped ({lead}{S}, {S}, 3) or float images shaped ({lead}3, {S}, {S}) in [0, 1]"
+    if x.dtype == torch.uint8:
+        if x.dim() != lead_dims + 3 or shape[-3:] != (S, S, 3):
+            raise ValueError(f"{name}: got uint8 shape {shape}; accepted: {accepted}")
+        # contiguous before float: a channels-last float copy makes the small convs slower
+        return x.movedim(-1, -3).contiguous().float().div_(255.0)
+    if x.is_floating_point():
+        if x.dim() != lead_dims + 3 or shape[-3:] != (3, S, S):
+            raise ValueError(f"{name}: got float shape {shape}; accepted: {accepted}")
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name}: contains NaN or inf; accepted: finite values in [0, 1]")
+        return x.float()
+    raise ValueError(f"{name}: got dtype {x.dtype}; accepted: {accepted}")
+
+
+def check_finite(x, name: str, shape: tuple) -> Tensor:
+    """x as a float32 tensor of exactly ``shape`` with no NaN/inf, else ValueError."""
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x, dtype=torch.float32)
+    if tuple(t.shape) != tuple(shape):
+        raise ValueError(f"{name}: got shape {tuple(t.shape)}; accepted: {tuple(shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}: contains NaN or inf; accepted: finite values")
+    return t
+
+
 def _autocast(method: Callable) -> Callable:
     """Run a policy method inside ``self.autocast()`` (config.autocast_dtype)."""
     @functools.wraps(method)
@@ -1093,22 +1217,15 @@ def _autocast(method: Callable) -> Callable:
 
 
 class IntentVLAPolicy(nn.Module):
-    """IntentVLA-mini and its baselines behind one LeRobot-style API.
+    """The LeRobot-style wrapper over ``IntentVLA`` (``self.model``): what a user calls.
 
-    Training batch (``compute_loss``; all tensors share the batch size B):
-      image            (B,S,S,3) uint8 or (B,3,S,S) float in [0,1]   current frame o_t
-      proprio          (B,P) float, env units                        current proprio
-      actions          (B,H,d_a) float, env units                    target chunk tau_t
-      instruction_ids  (B,T) long, optional (default: config.instructions[0])
-      history_tokens   (B,K',5,d_h) float: cached ``encode_history_frames`` of the window
-                       frames (intent, frozen encoder with the per-frame split); or
-      history_images   (B,K',S,S,3) uint8 / (B,K',3,S,S) float: the window frames themselves
-                       (raw_last, raw_uniform; intent with either encoder mode)
-      memory_tokens    (B,L,5,d_h), memory_age (B,L) long, memory_mask (B,L) bool (True =
-                       empty slot): the bank from ``build_memory_banks`` (memory)
-      intent           (B,) long: the true intent id (oracle)
-    K' = config.variant_window().n_frames, in the order of ``history_indices``. ``DemoData``
-    builds exactly these batches from toy_env demos.
+    It checks every input once, here; tokenises instructions; normalises proprio and actions
+    with statistics from the demos; keeps the rollout state (frame buffer, action queue, memory
+    bank); saves and loads. Batches for ``compute_loss`` / ``generate_chunks`` carry the keys of
+    ``IntentVLA`` in user units: image uint8 (B,S,S,3) or float (B,3,S,S) in [0, 1]; proprio
+    (B,P) and actions (B,H,d_a) in env units; history_images uint8 or float (B,K',...);
+    instruction_ids optional (default: config.instructions[0]). ``train_toy.DemoBatches``
+    builds them from demos.
     """
 
     def __init__(self, config: IntentVLAConfig):
@@ -1116,57 +1233,28 @@ class IntentVLAPolicy(nn.Module):
         if not isinstance(config, IntentVLAConfig):
             raise TypeError(f"config must be an IntentVLAConfig; got {type(config).__name__}")
         cfg = self.config = config
+        if torch.device(cfg.device).type == "cuda" and not torch.cuda.is_available():
+            raise bad_value("device", cfg.device, "cpu (torch.cuda.is_available() is False here)")
         self.tokenizer = WordTokenizer(cfg.instructions)
-        window = cfg.variant_window()
-        n_extra = window.n_frames if cfg.variant in RAW_VARIANTS else 0
-        device = torch.device(cfg.device)
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise _accepted("device", cfg.device, "cpu (torch.cuda.is_available() is False here)")
-        self.context_encoder = build_context_encoder(cfg, n_extra)
-        self.history_encoder = build_history_encoder(cfg) if cfg.variant in ("intent", "memory") else None
-        if cfg.variant == "memory" and not is_per_frame(self.history_encoder):
-            raise _accepted("history_encoder", cfg.history_encoder, "one with per-frame tokens "
-                            "(encode_frames, mix) for the memory variant, whose bank holds them")
-        if cfg.variant == "intent":
-            self.history_projection = HistoryProjection(cfg.history_dim, cfg.d_model)
-            self.fusion = GatedCrossAttentionFusion(cfg.d_model, cfg.n_heads, cfg.gate_init)
-        if cfg.variant == "memory":
-            self.memory_reader = GatedMemoryReader(cfg.history_dim, cfg.d_model, cfg.n_heads)
-        if cfg.variant == "oracle":
-            self.intent_embedding = nn.Embedding(cfg.num_intents, cfg.d_model)
-        self.action_head = FlowMatchingActionHead(cfg)
+        self.model = IntentVLA(cfg)
         # Normalisation statistics: saved as JSON beside the weights, so not in the state dict.
         for name, dim, value in (("proprio_mean", cfg.proprio_dim, 0.0), ("proprio_std", cfg.proprio_dim, 1.0),
                                  ("action_min", cfg.action_dim, -1.0), ("action_max", cfg.action_dim, 1.0)):
             self.register_buffer(name, torch.full((dim,), value), persistent=False)
         self.instruction = cfg.instructions[0]
         self.history_ablation = "none"
-        self.apply_history_freeze()
-        self.to(device)
-        self.check_encoders()
+        self.to(cfg.device)
+        modes = {m: m.training for m in self.modules()}
+        self.eval()
+        with self.autocast():
+            check_encoders(self.model, self.tokenize([self.instruction]))
+        for m, mode in modes.items():
+            m.training = mode
         self.reset()
 
-    # ------------------------------------------------------------------ helpers
     @property
     def device(self) -> torch.device:
         return self.proprio_mean.device
-
-    def apply_history_freeze(self) -> None:
-        """Apply the config's freeze flags (requires_grad off): g_phi (freeze_history_encoder)
-        and q_psi (freeze_context_encoder)."""
-        if self.history_encoder is not None:
-            self.history_encoder.requires_grad_(not self.config.freeze_history_encoder)
-        self.context_encoder.requires_grad_(not self.config.freeze_context_encoder)
-
-    def train(self, mode: bool = True) -> "IntentVLAPolicy":
-        """As nn.Module.train, but frozen encoders stay in eval mode (no dropout or norm-statistic
-        updates inside a frozen backbone)."""
-        super().train(mode)
-        for enc, frozen in ((self.context_encoder, self.config.freeze_context_encoder),
-                            (self.history_encoder, self.config.freeze_history_encoder)):
-            if enc is not None and frozen:
-                enc.eval()
-        return self
 
     def autocast(self):
         """The mixed-precision context of every forward pass (config.autocast_dtype: none | bf16)."""
@@ -1174,94 +1262,41 @@ class IntentVLAPolicy(nn.Module):
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    @torch.no_grad()
-    def check_encoders(self) -> None:
-        """Run q_psi and g_phi once on a dummy input of batch 1 and check what they give against
-        what the rest of the model was built for (d_model, 5 tokens of width history_dim per
-        frame), so that a plugged encoder of the wrong size fails here, naming expected and got."""
-        cfg, dev = self.config, self.device
-        s, k_raw = cfg.image_size, cfg.variant_window().n_frames if cfg.variant in RAW_VARIANTS else 0
-        modes = {m: m.training for m in self.modules()}
-        self.eval()
-        try:
-            with self.autocast():
-                image = torch.zeros(1, 3, s, s, device=dev)
-                extra = torch.zeros(1, k_raw, 3, s, s, device=dev) if k_raw else None
-                out = self.context_encoder(image, self.tokenize([self.instruction]),
-                                           torch.zeros(1, cfg.proprio_dim, device=dev), extra)
-                feats, mask = out if isinstance(out, tuple) and len(out) == 2 else (out, None)
-                got = tuple(feats.shape) if isinstance(feats, Tensor) else type(out).__name__
-                if not isinstance(feats, Tensor) or feats.dim() != 3 or got[0] != 1 or got[2] != cfg.d_model:
-                    raise ValueError(f"context encoder {cfg.context_encoder!r}: F_t has shape {got}; "
-                                     f"expected (1, N, d_model = {cfg.d_model}) and a padding mask or None "
-                                     "(set d_model to its width, or make it project to d_model)")
-                if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool
-                                         or tuple(mask.shape) != got[:2]):
-                    raise ValueError(f"context encoder {cfg.context_encoder!r}: its padding mask is "
-                                     f"{tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__}"
-                                     f"{' ' + str(mask.dtype) if isinstance(mask, Tensor) else ''}; "
-                                     f"expected a bool tensor {got[:2]} (True = padding) or None")
-                enc = self.history_encoder
-                if enc is not None:
-                    k = cfg.encoder_window().n_frames
-                    want = (1, N_SPECIAL * k, cfg.history_dim)
-                    u = enc(torch.zeros(1, k, 3, s, s, device=dev))
-                    got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
-                    if got != want:
-                        raise ValueError(f"history encoder {cfg.history_encoder!r}: U_t has shape {got} for "
-                                         f"K = {k} frames; expected (1, 5K, history_dim) = {want} "
-                                         "(1 camera + 4 register tokens per frame)")
-                    if is_per_frame(enc):
-                        got = tuple(enc.encode_frames(torch.zeros(k, 3, s, s, device=dev)).shape)
-                        if got != (k, N_SPECIAL, cfg.history_dim):
-                            raise ValueError(f"history encoder {cfg.history_encoder!r}: encode_frames gives "
-                                             f"{got} for {k} frames; expected {(k, N_SPECIAL, cfg.history_dim)}")
-        finally:
-            for m, mode in modes.items():
-                m.training = mode
-
     def parameter_counts(self) -> dict[str, int]:
-        """Parameters per top-level part and in total (frozen ones included)."""
-        counts = {name: sum(p.numel() for p in m.parameters()) for name, m in self.named_children()}
+        """Parameters per part of the network and in total (frozen ones included)."""
+        counts = {name: sum(p.numel() for p in m.parameters()) for name, m in self.model.named_children()}
         counts["total"] = sum(p.numel() for p in self.parameters())
         counts["trainable"] = sum(p.numel() for p in self.parameters() if p.requires_grad)
         return counts
 
+    # ------------------------------------------------------------------ instructions
+    def _own_tokenizer(self) -> bool:
+        return callable(getattr(self.model.context_encoder, "tokenize", None))
+
     def tokenize(self, texts: list[str]) -> Tensor:
         """Instruction strings -> ids (len(texts), T): the context encoder's own tokenizer if it
         has one, else the word-level tokenizer over config.instructions."""
-        if callable(getattr(self.context_encoder, "tokenize", None)):
-            return torch.as_tensor(self.context_encoder.tokenize(list(texts)), dtype=torch.long).to(self.device)
+        if self._own_tokenizer():
+            return torch.as_tensor(self.model.context_encoder.tokenize(list(texts)), dtype=torch.long).to(self.device)
         return torch.tensor([self.tokenizer.encode(t) for t in texts], dtype=torch.long, device=self.device)
 
     def vocab_size(self) -> int:
         """Number of instruction token ids the context encoder accepts."""
-        return int(getattr(self.context_encoder, "vocab_size", len(self.tokenizer.vocab)))
+        return int(getattr(self.model.context_encoder, "vocab_size", len(self.tokenizer.vocab)))
 
     def unknown_words(self, text: str) -> list[str]:
         """Words of ``text`` the word-level tokenizer would map to <unk> ([] with an own tokenizer)."""
-        if callable(getattr(self.context_encoder, "tokenize", None)):
-            return []
-        return self.tokenizer.unknown_words(text)
-
-    def prepare_images(self, images, name: str = "images", lead_dims: int = 1) -> Tensor:
-        """uint8 (..., S, S, 3) -> float (..., 3, S, S) in [0, 1] on the policy's device (see
-        ``prepare_images``). Call once on a dataset, not per batch."""
-        return prepare_images(images, self.config.image_size, name, lead_dims).to(self.device)
-
-    def _vector(self, x, name: str, shape: tuple) -> Tensor:
-        return check_finite(x, name, shape).to(self.device)
+        return [] if self._own_tokenizer() else self.tokenizer.unknown_words(text)
 
     # ------------------------------------------------------------------ normalisation
     @staticmethod
-    def compute_normalization(demos) -> dict[str, list[float]]:
-        """Statistics from demo arrays: proprio mean/std, action min/max per dimension.
-        Proprio is standardised; actions are mapped min..max -> -1..1 (GR00T's min-max)."""
-        proprio = np.asarray(_field(demos, "proprio"), np.float64)
-        actions = np.asarray(_field(demos, "actions"), np.float64)
+    def compute_normalization(proprio, actions) -> dict[str, list[float]]:
+        """Statistics from demo arrays (N, P) and (N, d_a): proprio mean/std, action min/max per
+        dimension. Proprio is standardised; actions are mapped min..max -> -1..1 (GR00T's)."""
+        proprio, actions = np.asarray(proprio, np.float64), np.asarray(actions, np.float64)
         for name, arr in (("proprio", proprio), ("actions", actions)):
             if arr.ndim != 2 or len(arr) == 0 or not np.isfinite(arr).all():
-                raise ValueError(f"demos[{name!r}]: got shape {arr.shape} (or NaN/inf); accepted: "
+                raise ValueError(f"{name}: got shape {arr.shape} (or NaN/inf); accepted: "
                                  "a non-empty finite (N, dim) array")
         std = proprio.std(0)
         lo, hi = actions.min(0), actions.max(0)
@@ -1294,117 +1329,88 @@ class IntentVLAPolicy(nn.Module):
     def unnormalize_actions(self, a: Tensor) -> Tensor:
         return (a + 1) / 2 * (self.action_max - self.action_min) + self.action_min
 
-    # ------------------------------------------------------------------ history
+    # ------------------------------------------------------------------ the boundary
+    def prepare_images(self, images, name: str = "images", lead_dims: int = 1) -> Tensor:
+        """``prepare_images`` on the policy's device. Call once on a dataset, not per batch."""
+        return prepare_images(images, self.config.image_size, name, lead_dims).to(self.device)
+
+    def _vector(self, x, name: str, shape: tuple) -> Tensor:
+        return check_finite(x, name, shape).to(self.device)
+
+    def _ids(self, x, name: str, shape: tuple, high: int | None = None) -> Tensor:
+        """x as a long tensor of ``shape`` (None: any size) with ids in [0, high), else ValueError."""
+        ids = torch.as_tensor(x, dtype=torch.long, device=self.device)
+        fits = ids.dim() == len(shape) and all(w is None or g == w for g, w in zip(ids.shape, shape))
+        in_range = not ids.numel() or (int(ids.min()) >= 0 and (high is None or int(ids.max()) < high))
+        if not fits or not in_range:
+            raise ValueError(f"{name}: got shape {tuple(ids.shape)}; accepted: {shape} ids in [0, {high or 'inf'})")
+        return ids
+
+    def model_batch(self, batch: dict) -> dict:
+        """A user batch checked and turned into the network's (see ``IntentVLA``): images to
+        float, proprio and actions normalised, the variant's history inputs checked."""
+        if not isinstance(batch, dict) or "image" not in batch or "proprio" not in batch:
+            raise ValueError("batch: accepted: a dict with at least 'image' and 'proprio'")
+        cfg = self.config
+        image = self.prepare_images(batch["image"], "image")
+        b = len(image)
+        out = {"image": image, "proprio": self.normalize_proprio(self._vector(batch["proprio"], "proprio", (b, cfg.proprio_dim)))}
+        if "instruction_ids" in batch:
+            out["instruction_ids"] = self._ids(batch["instruction_ids"], "instruction_ids", (b, None), self.vocab_size())
+        else:
+            out["instruction_ids"] = self.tokenize([self.instruction]).expand(b, -1)
+        if "actions" in batch:
+            out["actions"] = self.normalize_actions(self._vector(batch["actions"], "actions", (b, cfg.chunk_size, cfg.action_dim)))
+        window = cfg.variant_window()
+        k = window.n_frames if window is not None else 0
+        if cfg.variant == "intent" and "history_tokens" in batch:
+            trains_encoder = not cfg.freeze_history_encoder and torch.is_grad_enabled()
+            if is_per_frame(self.model.history_encoder) and not trains_encoder:
+                out["history_tokens"] = self._vector(batch["history_tokens"], "history_tokens", (b, k, N_SPECIAL, cfg.history_dim))
+            else:
+                raise ValueError(f"batch['history_tokens'] skips g_phi's per-frame stage, which {cfg.history_encoder!r} "
+                                 "lacks or a training step with freeze_history_encoder=False trains; accepted: batch['history_images']")
+        elif window is not None:
+            if "history_images" not in batch:
+                raise ValueError(f"variant={cfg.variant!r} needs batch['history_images']"
+                                 + (" or batch['history_tokens'] (cached)" if cfg.variant == "intent" else ""))
+            frames = self.prepare_images(batch["history_images"], "history_images", lead_dims=2)
+            if frames.shape[:2] != (b, k):
+                raise ValueError(f"history_images: got {tuple(frames.shape[:2])} frames; accepted: ({b}, {k})")
+            out["history_images"] = frames
+        if cfg.variant == "memory":
+            if "memory_tokens" not in batch:
+                raise ValueError("the memory variant needs batch['memory_tokens'], ['memory_age'], ['memory_mask']")
+            shape = (b, cfg.memory_length)
+            out["memory_tokens"] = self._vector(batch["memory_tokens"], "memory_tokens", shape + (N_SPECIAL, cfg.history_dim))
+            out["memory_age"] = self._ids(batch["memory_age"], "memory_age", shape)
+            out["memory_mask"] = torch.as_tensor(batch["memory_mask"], dtype=torch.bool, device=self.device)
+            if tuple(out["memory_mask"].shape) != shape:
+                raise ValueError(f"memory_mask: got {tuple(out['memory_mask'].shape)}; accepted: {shape}")
+        if cfg.variant == "oracle":
+            if "intent" not in batch:
+                raise ValueError("the oracle variant needs batch['intent'] (the true intent ids)")
+            out["intent"] = self._ids(torch.as_tensor(batch["intent"]).reshape(-1), "intent", (b,), cfg.num_intents)
+        return out
+
     @torch.no_grad()
     def encode_history_frames(self, frames, batch_size: int = 512) -> Tensor:
         """Per-frame tokens (N, 5, d_h) of g_phi's per-frame stage, for caching: with a frozen
         encoder, compute them once per dataset frame and pass windows of them as
         batch['history_tokens']. frames: uint8 (N,S,S,3) or float (N,3,S,S)."""
-        if self.history_encoder is None:
-            raise ValueError(f"variant={self.config.variant!r} has no history encoder; accepted: 'intent', 'memory'")
-        if not is_per_frame(self.history_encoder):
-            raise _accepted("history_encoder", self.config.history_encoder,
-                            "one with per-frame tokens (encode_frames, mix) to cache them")
+        enc = self.model.history_encoder
+        if enc is None or not is_per_frame(enc):
+            raise bad_value("history_encoder", f"{self.config.variant}/{self.config.history_encoder}",
+                            "an intent or memory policy whose g_phi has per-frame tokens (encode_frames, mix)")
         frames = self.prepare_images(frames, "frames")
         with self.autocast():
-            return torch.cat([self.history_encoder.encode_frames(frames[i: i + batch_size]).float()
+            return torch.cat([enc.encode_frames(frames[i: i + batch_size]).float()
                               for i in range(0, len(frames), batch_size)])
 
-    def _history_u(self, batch: dict, b: int) -> Tensor:
-        """U_t (B, 5K', d_h) from cached per-frame tokens or from the window frames."""
-        cfg, enc = self.config, self.history_encoder
-        k = cfg.variant_window().n_frames
-        train_encoder = not cfg.freeze_history_encoder and torch.is_grad_enabled()
-        if not is_per_frame(enc):  # a whole-window encoder (vggt): runs on the frames themselves
-            if "history_images" not in batch:
-                raise ValueError(f"history_encoder={cfg.history_encoder!r} encodes whole windows; "
-                                 "accepted: batch['history_images'] (not cached history_tokens)")
-            frames = self._window_images(batch, b)
-            with torch.set_grad_enabled(train_encoder):
-                return enc(frames)
-        if "history_tokens" in batch:
-            if train_encoder:
-                raise ValueError("batch['history_tokens'] skips the per-frame stage, which "
-                                 "freeze_history_encoder=False trains; accepted: batch['history_images']")
-            tokens = self._vector(batch["history_tokens"], "history_tokens", (b, k, N_SPECIAL, cfg.history_dim))
-        elif "history_images" in batch:
-            frames = self._window_images(batch, b)
-            with torch.set_grad_enabled(train_encoder):
-                tokens = enc.encode_frames(frames.flatten(0, 1)).view(b, k, N_SPECIAL, -1)
-        else:
-            raise ValueError("the intent variant needs batch['history_tokens'] (cached) or batch['history_images']")
-        with torch.set_grad_enabled(train_encoder):
-            return enc.mix(tokens)
-
-    def _window_images(self, batch: dict, b: int) -> Tensor:
-        """batch['history_images'] as float (B, K', 3, S, S), checked."""
-        if "history_images" not in batch:
-            raise ValueError(f"variant={self.config.variant!r} needs batch['history_images']")
-        frames = self.prepare_images(batch["history_images"], "history_images", lead_dims=2)
-        k = self.config.variant_window().n_frames
-        if frames.shape[:2] != (b, k):
-            raise ValueError(f"history_images: got {tuple(frames.shape[:2])} frames; accepted: ({b}, {k})")
-        return frames
-
-    def _memory_inputs(self, batch: dict, b: int) -> tuple[Tensor, Tensor, Tensor]:
-        """The bank (B, L, 5, d_h), its ages (B, L) and empty-slot mask (B, L), checked."""
-        cfg, shape = self.config, (b, self.config.memory_length)
-        if "memory_tokens" not in batch:
-            raise ValueError("the memory variant needs batch['memory_tokens'], ['memory_age'], ['memory_mask']")
-        bank = self._vector(batch["memory_tokens"], "memory_tokens", shape + (N_SPECIAL, cfg.history_dim))
-        age = torch.as_tensor(batch["memory_age"], dtype=torch.long, device=self.device)
-        empty = torch.as_tensor(batch["memory_mask"], dtype=torch.bool, device=self.device)
-        if tuple(age.shape) != shape or tuple(empty.shape) != shape:
-            raise ValueError(f"memory_age / memory_mask: got {tuple(age.shape)} / {tuple(empty.shape)}; accepted: {shape}")
-        return bank, age, empty
-
-    def _intent_ids(self, batch: dict, b: int) -> Tensor:
-        """batch['intent'] as (B,) long in [0, num_intents), checked (oracle)."""
-        if "intent" not in batch:
-            raise ValueError("the oracle variant needs batch['intent'] (the true intent ids)")
-        intent = torch.as_tensor(batch["intent"], dtype=torch.long, device=self.device).reshape(-1)
-        n = self.config.num_intents
-        if intent.shape != (b,) or not 0 <= int(intent.min()) <= int(intent.max()) < n:
-            raise ValueError(f"intent: got {intent.tolist()}; accepted: {b} ids in [0, {n})")
-        return intent
-
-    # ------------------------------------------------------------------ forward
-    def encode_context(self, batch: dict) -> tuple[Tensor, Tensor | None, Tensor]:
-        """C_t (B, N_c, d), its padding mask (B, N_c) or None, and the normalised proprio (B, P).
-
-        frame/raw: C_t = F_t;  intent: C_t = [F'_t ; e_t] (Eq. 7; F'_t only without the
-        intent token);  memory: C_t = gated memory read of F_t;  oracle: [F_t ; embed(intent)]."""
-        cfg = self.config
-        image = self.prepare_images(batch["image"], "image")
-        b = image.shape[0]
-        proprio = self.normalize_proprio(self._vector(batch["proprio"], "proprio", (b, cfg.proprio_dim)))
-        if "instruction_ids" in batch:
-            text = torch.as_tensor(batch["instruction_ids"], dtype=torch.long, device=self.device)
-            if text.dim() != 2 or text.shape[0] != b or not 0 <= int(text.min()) <= int(text.max()) < self.vocab_size():
-                raise ValueError(f"instruction_ids: got shape {tuple(text.shape)}; accepted: ({b}, T) "
-                                 f"ids in [0, {self.vocab_size()})")
-        else:
-            text = self.tokenize([self.instruction]).expand(b, -1)
-        extra = self._window_images(batch, b) if cfg.variant in RAW_VARIANTS else None
-        feats, mask = self.context_encoder(image, text, proprio, extra)
-        extra_token = None
-        if cfg.variant == "intent":
-            u_tilde, e = self.history_projection(self._history_u(batch, b))
-            feats = self.fusion(feats, u_tilde)
-            extra_token = e if cfg.use_intent_token else None
-        elif cfg.variant == "memory":
-            feats = self.memory_reader(feats, *self._memory_inputs(batch, b))
-        elif cfg.variant == "oracle":
-            extra_token = self.intent_embedding(self._intent_ids(batch, b))[:, None]
-        if extra_token is not None:
-            feats = torch.cat([feats, extra_token], 1)
-            if mask is not None:
-                mask = F.pad(mask, (0, 1), value=False)
-        return feats, mask, proprio
-
+    # ------------------------------------------------------------------ loss and sampling
     def draw_flow(self, n_rows: int) -> dict:
         """The random part of L_flow for n_rows samples: noise eps ~ N(0, I) and flow times s
-        (flow_repeats of each per row), from the global torch RNG in compute_loss's order."""
+        (flow_repeats of each per row), from the global torch RNG."""
         cfg = self.config
         n = n_rows * cfg.flow_repeats
         noise = torch.randn(n, cfg.chunk_size, cfg.action_dim, device=self.device)
@@ -1412,46 +1418,32 @@ class IntentVLAPolicy(nn.Module):
         return {"flow_noise": noise, "flow_time": s}
 
     def forward(self, batch: dict) -> Tensor:
-        """The module's forward is the training loss, so that DistributedDataParallel, which
-        synchronises gradients through forward, can wrap the policy (train_toy under torchrun)."""
+        """The training loss, so that DistributedDataParallel (which synchronises gradients
+        through forward) can wrap the policy."""
         return self.compute_loss(batch)
 
     @_autocast
     def compute_loss(self, batch: dict) -> Tensor:
-        """L_flow on one batch (keys in the class docstring): X_s = (1 - s) eps + s tau with
-        s from ``sample_flow_time``, target tau - eps, in normalised action units."""
-        cfg = self.config
-        context, mask, proprio = self.encode_context(batch)
-        b = context.shape[0]
-        actions = self.normalize_actions(self._vector(batch["actions"], "actions", (b, cfg.chunk_size, cfg.action_dim)))
-        if cfg.flow_repeats > 1:  # StarVLA's repeated diffusion steps: more (eps, s) per context
-            context, proprio, actions = (x.repeat_interleave(cfg.flow_repeats, 0) for x in (context, proprio, actions))
-            mask = None if mask is None else mask.repeat_interleave(cfg.flow_repeats, 0)
-        if "flow_noise" in batch:  # drawn by the caller (draw_flow), e.g. once for all DDP ranks
-            noise, s = batch["flow_noise"].to(actions), batch["flow_time"].to(actions)
-            if noise.shape != actions.shape or s.shape != actions.shape[:1]:
-                raise ValueError(f"flow_noise {tuple(noise.shape)}, flow_time {tuple(s.shape)}; accepted: "
-                                 f"{tuple(actions.shape)} and ({len(actions)},) (rows x flow_repeats)")
-        else:
-            noise, s = self.draw_flow(b).values()
-        velocity = self.action_head(flow_interpolate(noise, actions, s), s, context, mask, proprio)
-        return flow_matching_loss(velocity.float(), actions, noise)
+        """L_flow on one user batch; flow_noise / flow_time are drawn here unless the caller
+        drew them (``draw_flow``, e.g. once for all data-parallel ranks)."""
+        inputs = self.model_batch(batch)
+        if "actions" not in inputs:
+            raise ValueError("compute_loss needs batch['actions'] (B, H, d_a), the target chunks")
+        rows = len(inputs["actions"]) * self.config.flow_repeats
+        flow = {k: batch[k] for k in ("flow_noise", "flow_time") if k in batch} or self.draw_flow(len(inputs["actions"]))
+        noise, s = flow["flow_noise"].to(inputs["actions"]), flow["flow_time"].to(inputs["actions"])
+        if tuple(noise.shape) != (rows,) + tuple(inputs["actions"].shape[1:]) or tuple(s.shape) != (rows,):
+            raise ValueError(f"flow_noise {tuple(noise.shape)}, flow_time {tuple(s.shape)}; accepted: "
+                             f"({rows}, H, d_a) and ({rows},) (rows x flow_repeats)")
+        return self.model({**inputs, "flow_noise": noise, "flow_time": s})
 
     @torch.no_grad()
     @_autocast
     def generate_chunks(self, batch: dict, n: int = 1) -> Tensor:
-        """n independent chunks per batch row: (B, n, H, d_a) in env units, clipped to the
-        action bounds [-1, 1]. The context is computed once and shared by the n samples."""
+        """n independent chunks per batch row: (B, n, H, d_a) in env units, clipped to [-1, 1]."""
         if not isinstance(n, int) or n < 1:
-            raise _accepted("n", n, "an integer >= 1")
-        cfg = self.config
-        context, mask, proprio = self.encode_context(batch)
-        b = context.shape[0]
-        context, proprio = context.repeat_interleave(n, 0), proprio.repeat_interleave(n, 0)
-        mask = None if mask is None else mask.repeat_interleave(n, 0)
-        x0 = torch.randn(b * n, cfg.chunk_size, cfg.action_dim, device=self.device)
-        x = euler_sample(lambda x, s: self.action_head(x, s, context, mask, proprio).float(), x0, cfg.num_inference_steps)
-        return self.unnormalize_actions(x).clamp(-1, 1).view(b, n, cfg.chunk_size, cfg.action_dim)
+            raise bad_value("n", n, "an integer >= 1")
+        return self.unnormalize_actions(self.model.sample(self.model_batch(batch), n)).clamp(-1, 1)
 
     # ------------------------------------------------------------------ rollout API
     def reset(self) -> None:
@@ -1476,7 +1468,7 @@ class IntentVLAPolicy(nn.Module):
     @history_ablation.setter
     def history_ablation(self, mode: str) -> None:
         if mode not in HISTORY_ABLATIONS:
-            raise _accepted("history_ablation", mode, HISTORY_ABLATIONS)
+            raise bad_value("history_ablation", mode, HISTORY_ABLATIONS)
         self._history_ablation = mode
 
     def _observe(self, obs: dict) -> dict:
@@ -1489,9 +1481,10 @@ class IntentVLAPolicy(nn.Module):
                  "instruction": obs.get("instruction", self.instruction), "intent": obs.get("intent")}
         if self.config.variant == "oracle" and frame["intent"] is None:
             raise ValueError("the oracle variant needs obs['intent'] (the true intent id)")
-        if self.history_encoder is not None and is_per_frame(self.history_encoder):
+        enc = self.model.history_encoder
+        if enc is not None and is_per_frame(enc):
             with self.autocast():  # once per frame, reused by every later window
-                frame["tokens"] = self.history_encoder.encode_frames(frame["image"][None])[0].float()
+                frame["tokens"] = enc.encode_frames(frame["image"][None])[0].float()
         return frame
 
     def _inference_batch(self, frame: dict) -> dict:
@@ -1506,10 +1499,8 @@ class IntentVLAPolicy(nn.Module):
                 frames = [frames[i] for i in torch.randperm(len(frames)).tolist()]
             elif ablation == "blank":
                 frames = [frame] * len(frames)
-            if cfg.variant == "intent" and "tokens" in frame:
-                batch["history_tokens"] = torch.stack([f["tokens"] for f in frames])[None]
-            else:
-                batch["history_images"] = torch.stack([f["image"] for f in frames])[None]
+            key = "history_tokens" if cfg.variant == "intent" and "tokens" in frame else "history_images"
+            batch[key] = torch.stack([f["tokens" if key == "history_tokens" else "image"] for f in frames])[None]
         if cfg.variant == "memory":
             tokens, age, empty = self._bank.read(t, frame["tokens"])
             n = int((~empty).sum())
@@ -1553,14 +1544,13 @@ class IntentVLAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, directory) -> None:
-        """Write config.json, normalization.json and model.pt (a plain state dict), each
-        atomically (a temporary file in the same folder, then os.replace)."""
+        """Write config.json, normalization.json and model.pt (a plain state dict), each atomically."""
         directory = os.fspath(directory)
         os.makedirs(directory, exist_ok=True)
         atomic_write(os.path.join(directory, CONFIG_FILE),
-                      lambda f: f.write(json.dumps(self.config.to_dict(), indent=2).encode()))
+                     lambda f: f.write(json.dumps(self.config.to_dict(), indent=2).encode()))
         atomic_write(os.path.join(directory, NORM_FILE),
-                      lambda f: f.write(json.dumps(self.normalization_stats(), indent=2).encode()))
+                     lambda f: f.write(json.dumps(self.normalization_stats(), indent=2).encode()))
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         atomic_write(os.path.join(directory, WEIGHTS_FILE), lambda f: torch.save(state, f))
 
@@ -1576,14 +1566,12 @@ class IntentVLAPolicy(nn.Module):
                 raise FileNotFoundError(f"{path}: missing; save_pretrained writes "
                                         f"{CONFIG_FILE}, {NORM_FILE} and {WEIGHTS_FILE}")
         try:
-            config = IntentVLAConfig.from_dict(_read_json(paths[CONFIG_FILE]))
+            config = IntentVLAConfig.from_dict(read_json(paths[CONFIG_FILE]))
         except (ValueError, TypeError) as err:
             raise ValueError(f"{paths[CONFIG_FILE]}: not a valid config ({err})") from err
-        if device is not None:
-            config = dataclasses.replace(config, device=device)
-        policy = cls(config)
+        policy = cls(config if device is None else dataclasses.replace(config, device=device))
         try:
-            policy.set_normalization(_read_json(paths[NORM_FILE]))
+            policy.set_normalization(read_json(paths[NORM_FILE]))
         except ValueError as err:
             raise ValueError(f"{paths[NORM_FILE]}: {err}") from err
         try:
@@ -1597,326 +1585,5 @@ class IntentVLAPolicy(nn.Module):
             policy.load_state_dict(state, strict=True)
         except RuntimeError as err:
             raise ValueError(f"{paths[WEIGHTS_FILE]}: weights do not match {paths[CONFIG_FILE]}: {err}") from err
-        policy.apply_history_freeze()
+        policy.model.apply_freeze()
         return policy
-
-
-def atomic_write(path: str, write: Callable) -> None:
-    """Call ``write(f)`` on a temporary file in the folder of ``path``, then rename it over
-    ``path``: a crash or Ctrl-C never leaves a half-written file."""
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def _read_json(path: str):
-    try:
-        with open(path, "rb") as f:
-            return json.loads(f.read().decode())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not a readable JSON file ({err})") from err
-
-
-def _field(demos, key: str):
-    """demos[key] for dicts, npz files and toy_env.Demos alike."""
-    try:
-        return demos[key]
-    except (KeyError, TypeError, IndexError):
-        if hasattr(demos, key):
-            return getattr(demos, key)
-        raise ValueError(f"demos lack the field {key!r}") from None
-
-
-# ============================================================================ training-side data
-class DemoData:
-    """Demo arrays (toy_env.collect_demos) held as tensors, converted once, plus the index tables
-    that turn dataset rows into ``compute_loss`` batches for ``policy``'s variant.
-
-    data = DemoData(policy, demos)         # after policy.set_normalization(...)
-    batch = data.batch(rows)               # rows: LongTensor of dataset indices
-    data.rows(episodes)                    # dataset rows of some episodes (train / held-out split)
-    data.refresh_history_cache()           # after pretrain_history_encoder (frozen encoders)
-    """
-
-    def __init__(self, policy: IntentVLAPolicy, demos):
-        cfg = self.config = policy.config
-        self.policy = policy
-        self.images = policy.prepare_images(_field(demos, "images"), "demos['images']")
-        n = len(self.images)
-        self.proprio = check_finite(_field(demos, "proprio"), "demos['proprio']", (n, cfg.proprio_dim))
-        self.actions = check_finite(_field(demos, "actions"), "demos['actions']", (n, cfg.action_dim))
-        self.episode = np.asarray(_field(demos, "episode")).reshape(-1)
-        self.step = np.asarray(_field(demos, "step")).reshape(-1)
-        self.intent = torch.as_tensor(np.asarray(_field(demos, "intent")), dtype=torch.long)
-        instruction = str(_field(demos, "instruction"))
-        unknown = policy.unknown_words(instruction)
-        if unknown:
-            raise ValueError(f"demos['instruction']={instruction!r} has words {unknown} outside the "
-                             f"vocabulary; accepted: words of config.instructions {list(cfg.instructions)}")
-        self.instruction_ids = policy.tokenize([instruction])
-        self.chunk_idx = torch.from_numpy(chunk_indices(self.episode, self.step, cfg.chunk_size))
-        window = cfg.variant_window()
-        self.hist_idx = None if window is None else torch.from_numpy(history_indices(self.episode, self.step, window))
-        self.frame_tokens = self.memory = None
-        self.refresh_history_cache()
-
-    def refresh_history_cache(self) -> None:
-        """(Re)compute the cached per-frame history tokens and memory banks (frozen encoders)."""
-        enc = self.policy.history_encoder
-        if enc is None or not self.config.freeze_history_encoder or not is_per_frame(enc):
-            return
-        if int(enc.pretrain_steps) == 0:
-            warnings.warn("the history encoder is frozen but was never pretrained; "
-                          "call pretrain_history_encoder first")
-        self.frame_tokens = self.policy.encode_history_frames(self.images)
-        if self.config.variant == "memory":
-            self.memory = build_memory_banks(self.frame_tokens, self.episode, self.step, self.config.memory_length)
-
-    def __len__(self) -> int:
-        return len(self.images)
-
-    def rows(self, episodes=None) -> Tensor:
-        """Dataset rows (long) of the given episode ids (all rows if None)."""
-        keep = np.ones(len(self), bool) if episodes is None else np.isin(self.episode, np.asarray(episodes))
-        return torch.from_numpy(np.flatnonzero(keep))
-
-    def batch(self, rows: Tensor) -> dict:
-        rows = torch.as_tensor(rows, dtype=torch.long)
-        cfg = self.config
-        batch = {"image": self.images[rows], "proprio": self.proprio[rows],
-                 "actions": self.actions[self.chunk_idx[rows]],
-                 "instruction_ids": self.instruction_ids.expand(len(rows), -1), "intent": self.intent[rows]}
-        if self.hist_idx is not None:
-            window = self.hist_idx[rows]
-            if cfg.variant == "intent" and self.frame_tokens is not None:
-                batch["history_tokens"] = self.frame_tokens[window]
-            else:
-                batch["history_images"] = self.images[window]
-        if self.memory is not None:
-            tokens, age, empty = self.memory
-            batch.update(memory_tokens=tokens[rows], memory_age=age[rows], memory_mask=empty[rows])
-        return batch
-
-
-def make_optimizer(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Optimizer:
-    """AdamW, fused where torch supports it (about 4x faster optimiser steps on CPU here)."""
-    params = [p for p in params if p.requires_grad]
-    try:
-        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-
-
-def _pretraining_inputs(frames, geometry, cfg: IntentVLAConfig, device) -> tuple[Tensor, Tensor]:
-    """Both geometry pretrainings' inputs: frames as float (N,3,S,S) and the (N, G) geometry
-    checked and standardised per column."""
-    frames = prepare_images(frames, cfg.image_size, "frames").to(device)
-    geo = torch.as_tensor(np.asarray(geometry), dtype=torch.float32, device=device)
-    if geo.shape != (len(frames), cfg.geometry_dim) or not bool(torch.isfinite(geo).all()):
-        raise ValueError(f"geometry: got shape {tuple(geo.shape)}; accepted: finite ({len(frames)}, {cfg.geometry_dim})")
-    return frames, (geo - geo.mean(0)) / geo.std(0).clamp_min(1e-3)
-
-
-def pretrain_context_encoder(policy: "IntentVLAPolicy", frames, geometry, steps: int = 300,
-                             batch: int = 64, lr: float = 1e-3, seed: int = 0) -> dict:
-    """Teach q_psi where things are before the policy is trained (any variant).
-
-    Toy stand-in for the VLM's own pretraining: the paper fine-tunes Qwen3-VL, which already
-    localises objects; a small CNN from scratch does not, and a policy that cannot place the
-    block within two pixels fails at the grasp whatever its history tells it. So the context
-    encoder first regresses each single frame's geometry vector (agent, object, place centres,
-    gripper state; no intent, no phase) from the mean of its image and keypoint tokens
-    through a throw-away linear head, for ``steps`` AdamW steps. Text is the default instruction, proprio is zero
-    (the image must carry the positions). Targets are standardised; the loss is MSE.
-    train_toy.py runs it once per run and starts every variant from the same weights.
-
-    Returns {"loss": [...], "seconds": wall time}."""
-    enc, cfg = policy.context_encoder, policy.config
-    device = policy.device
-    frames, geo_n = _pretraining_inputs(frames, geometry, cfg, device)
-    head = nn.Linear(cfg.d_model, cfg.geometry_dim).to(device)
-    n_image = enc.tokens_per_frame
-    gen = torch.Generator().manual_seed(seed)
-    trainable = [p.requires_grad for p in enc.parameters()]
-    enc.requires_grad_(True)  # also when q_psi is to stay frozen afterwards
-    opt = make_optimizer(list(enc.parameters()) + list(head.parameters()), lr)
-    text = policy.tokenize([policy.instruction]).expand(batch, -1)
-    proprio = torch.zeros(batch, cfg.proprio_dim, device=device)
-    out, t0 = {"loss": []}, time.time()
-    for _ in range(steps):
-        rows = torch.randint(len(frames), (batch,), generator=gen).to(device)
-        feats, _ = enc(frames[rows], text, proprio)
-        loss = F.mse_loss(head(feats[:, :n_image].mean(1)), geo_n[rows])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        out["loss"].append(loss.item())
-    for p, flag in zip(enc.parameters(), trainable):
-        p.requires_grad_(flag)
-    out["seconds"] = time.time() - t0
-    return out
-
-
-def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step, frame_steps: int = 400,
-                             window_steps: int = 300, frame_batch: int = 128, window_batch: int = 64,
-                             lr: float = 1e-3, seed: int = 0, log_every: int = 0) -> dict:
-    """Teach g_phi geometry from frames alone, then leave it frozen (if the config says so).
-
-    The paper's VGGT is pretrained on multi-view geometry and frozen; in miniature, without
-    intent labels, in two phases so that it costs seconds on a CPU:
-      1. per-frame stage on single frames: the camera token of a frame regresses its geometry
-         vector (``geometry`` (N, G): agent, object, place centres, gripper state), through
-         the camera head;
-      2. cross-frame stage on windows drawn with the encoder's window rule, the per-frame
-         tokens computed once for all frames (as training will cache them): each frame's
-         camera token again regresses its geometry, its four registers the change from the
-         previous window frame (zero for the first).
-    Targets are standardised; losses are MSE (phase 2: camera + registers).
-
-    frames: uint8 (N,S,S,3) or float (N,3,S,S); episode, step: (N,) as in the demos.
-    Returns {"frame_loss": [...], "window_loss": [...], "seconds": wall time}.
-    """
-    enc = policy_or_encoder
-    if isinstance(enc, IntentVLAPolicy):
-        enc = enc.history_encoder
-    if not isinstance(enc, HistoryEncoder):
-        raise ValueError(f"pretrain_history_encoder: got {type(policy_or_encoder).__name__}; accepted: "
-                         "an IntentVLAPolicy with a history encoder (intent, memory) or a HistoryEncoder")
-    cfg = enc.config
-    device = next(enc.parameters()).device
-    frames, geo_n = _pretraining_inputs(frames, geometry, cfg, device)
-    window = torch.from_numpy(history_indices(episode, step, cfg.encoder_window())).to(device)
-    k = window.shape[1]
-    prev = torch.cat([window[:, :1], window[:, :-1]], 1)  # the previous window frame (itself first)
-    delta = geo_n[window] - geo_n[prev]
-    delta = delta / delta.flatten(0, 1).std(0).clamp_min(1e-3)
-    gen = torch.Generator().manual_seed(seed)
-    out, t0 = {"frame_loss": [], "window_loss": []}, time.time()
-
-    def fit(n_steps, batch, loss_fn, name):
-        opt = make_optimizer(enc.parameters(), lr)
-        for it in range(n_steps):
-            loss = loss_fn(torch.randint(len(frames), (batch,), generator=gen).to(device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            out[name].append(loss.item())
-            if log_every and (it + 1) % log_every == 0:
-                print(f"  pretrain {name} step {it + 1}/{n_steps}: loss {np.mean(out[name][-log_every:]):.4f}")
-
-    enc.requires_grad_(True)
-    try:
-        fit(frame_steps, frame_batch, lambda rows: F.mse_loss(
-            enc.camera_head(enc.encode_frames(frames[rows])[:, 0]), geo_n[rows]), "frame_loss")
-        with torch.no_grad():
-            tokens = torch.cat([enc.encode_frames(frames[i: i + 512]) for i in range(0, len(frames), 512)])
-
-        def window_loss(rows):
-            cam, reg = enc.geometry_predictions(enc.mix(tokens[window[rows]]), k)
-            return F.mse_loss(cam, geo_n[window[rows]]) + F.mse_loss(reg, delta[rows])
-
-        fit(window_steps, window_batch, window_loss, "window_loss")
-    finally:
-        enc.requires_grad_(not cfg.freeze_history_encoder)
-    enc.pretrain_steps += frame_steps + window_steps
-    out["seconds"] = time.time() - t0
-    return out
-
-
-# ============================================================================ analysis helpers for the notebooks
-# Used by notebooks/ (and tests/test_notebooks.py); nothing above depends on them.
-@contextlib.contextmanager
-def capture_fusion_attention(policy: IntentVLAPolicy):
-    """Record what the gated cross-attention of Eq. 6 looks at.
-
-        F'_t = F_t + sigma(alpha) MHA(Q = LN(F_t), K = U~_t, V = U~_t)
-
-    Inside the ``with`` block every forward pass through ``policy.fusion`` appends its
-    attention weights to the yielded list: one float tensor (B, n_heads, N, 5K') per call,
-    where N is the number of current-context tokens F_t (the queries) and 5K' the history
-    tokens U~_t (the keys: per window frame, oldest first, its camera token and then its 4
-    register tokens, as g_phi emits them). Each row sums to 1 over the keys.
-
-    ``Attention.forward`` uses torch's fused scaled_dot_product_attention, which never
-    materialises the weights; here the same projections are applied and
-    softmax(Q K^T / sqrt(d_head)) is formed explicitly, so the fusion's output is unchanged
-    (up to float rounding). Only the intent variant has this fusion.
-
-        with capture_fusion_attention(policy) as weights:
-            policy.sample_chunks(obs, 1)
-        w = weights[-1][0].mean(dim=(0, 1)).view(K, 5)   # per (frame, token), all heads / queries
-    """
-    if getattr(policy, "fusion", None) is None:
-        raise _accepted("policy.config.variant", policy.config.variant, "'intent' (the variant with the gated fusion)")
-    attn = policy.fusion.attn
-    weights: list[Tensor] = []
-
-    def forward(x: Tensor, keys: Tensor | None = None, values: Tensor | None = None,
-                key_padding_mask: Tensor | None = None) -> Tensor:
-        q, k, v = attn.split_heads(x, keys, values)
-        logits = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
-        if key_padding_mask is not None:
-            logits = logits.masked_fill(key_padding_mask[:, None, None, :], float("-inf"))
-        w = logits.softmax(-1)
-        weights.append(w.detach().float().cpu())
-        return attn.out((w @ v).transpose(1, 2).flatten(2))
-
-    attn.forward = forward  # an instance attribute shadows the class's forward
-    try:
-        yield weights
-    finally:
-        del attn.forward
-
-
-@torch.no_grad()
-def context_embeddings(policy: IntentVLAPolicy, images, proprio=None, batch_size: int = 256) -> Tensor:
-    """One vector per frame from q_psi: the mean of the frame's image and keypoint tokens of
-    F_t (the readout ``pretrain_context_encoder`` trains), (N, d).
-
-    This is what a frame-only policy knows about the current frame. The instruction is the
-    default one and proprio is zero unless given (N, P), as in the geometry pretraining, so
-    the image alone decides. images: uint8 (N,S,S,3) or float (N,3,S,S)."""
-    enc = policy.context_encoder
-    if not isinstance(enc, CurrentContextEncoder):
-        raise _accepted("context_encoder", policy.config.context_encoder, "'toy' (CurrentContextEncoder)")
-    frames = policy.prepare_images(images, "images")
-    n, cfg = len(frames), policy.config
-    p = torch.zeros(n, cfg.proprio_dim, device=policy.device) if proprio is None else \
-        policy.normalize_proprio(policy._vector(proprio, "proprio", (n, cfg.proprio_dim)))
-    out = []
-    for i in range(0, n, batch_size):
-        rows = slice(i, i + batch_size)
-        text = policy.tokenize([policy.instruction]).expand(len(frames[rows]), -1)
-        feats, _ = enc(frames[rows], text, p[rows])
-        out.append(feats[:, : enc.tokens_per_frame].mean(1).float().cpu())
-    return torch.cat(out) if out else torch.zeros(0, cfg.d_model)
-
-
-@torch.no_grad()
-def history_embeddings(policy: IntentVLAPolicy, images, episode, step, rows=None,
-                       batch_size: int = 256) -> Tensor:
-    """One vector per dataset row from g_phi: Pool(U_t) = the mean of the 5K history tokens of
-    the row's window h_t^K (the quantity e_t = W_e Pool(U_t) projects), (len(rows), d_h).
-
-    Where ``context_embeddings`` sees one frame, this sees the K frames before it (the window
-    rule of the config, padded at the episode start), so it can tell the way out from the way
-    back. images, episode, step: the whole demo arrays (windows index into them); rows: the
-    rows to embed (default all). Needs a per-frame history encoder (the toys)."""
-    enc = policy.history_encoder
-    if enc is None or not is_per_frame(enc):
-        raise _accepted("policy", policy.config.variant, "an intent / memory policy with a per-frame history encoder")
-    tokens = policy.encode_history_frames(images)  # (N, 5, d_h), once per frame
-    window = torch.from_numpy(history_indices(episode, step, policy.config.encoder_window()))
-    rows = torch.arange(len(window)) if rows is None else torch.as_tensor(np.asarray(rows), dtype=torch.long)
-    out = []
-    with policy.autocast():
-        for i in range(0, len(rows), batch_size):
-            u = enc.mix(tokens[window[rows[i: i + batch_size]]].to(policy.device))
-            out.append(u.mean(1).float().cpu())
-    return torch.cat(out) if out else torch.zeros(0, policy.config.history_dim)

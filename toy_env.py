@@ -17,7 +17,8 @@ What lives here
     * Scripted experts (``expert_action``), the demo collector (``collect_demos``, ``Demos``),
       and a command line that draws a filmstrip of one expert episode.
 
-What does not live here: models (intentvla_mini.py), training and evaluation (train_toy.py).
+What does not live here: models (intentvla_mini.py), training (train_toy.py), evaluation
+(evaluation.py), the notebooks' helpers (notebooks/lesson_helpers.py).
 
 Why the aliasing is real
     The places between which the object travels look identical, the expert carries the object
@@ -47,6 +48,8 @@ import numpy as np
 import pymunk
 from gymnasium import spaces
 
+from run_utils import code_hash
+
 # ----------------------------------------------------------------------------- constants
 CONTROL_DT = 0.1  # seconds per control step (10 Hz, as gym-pusht)
 PHYSICS_SUBSTEPS = 5  # pymunk steps per control step
@@ -72,6 +75,7 @@ DEMO_FORMAT_VERSION = 3
 EXPERT_PAUSE_STEPS = 3
 GEOMETRY_DIM = 13  # length of AliasedTableEnv.geometry(), the geometry pretraining's target
 NAMESPACE = "IntentVLAMini"
+PRESENTATION = ("draw_strip_cell", "draw_filmstrip", "main")  # left out of the code version
 
 # Colours (RGB). Distinct for a reader: the gripper ring is green when open, purple when
 # closed; places are blue; the object is red. None of them changes with the latent phase.
@@ -211,6 +215,17 @@ def draw_background(size: int, places: np.ndarray, style: str) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- environment
+def move_toward(pos: np.ndarray, target) -> np.ndarray:
+    """The controller, one control step: the move from ``pos`` straight toward ``target``
+    (kept AGENT_LIMIT inside the walls), at most MAX_SPEED long. ``step`` executes it;
+    ``chunk_intent`` and the notebooks' planned paths replay it without physics (the gripper
+    is kinematic)."""
+    delta = np.clip(target, -AGENT_LIMIT, AGENT_LIMIT) - pos
+    dist = float(np.hypot(*delta))
+    return delta * (MAX_SPEED / dist) if dist > MAX_SPEED else delta
+
+
+# ----------------------------------------------------------------------------- environment
 class AliasedTableEnv(gym.Env):
     """Base class of the toy tasks: physics, rendering, grasping and the info dict.
 
@@ -305,14 +320,9 @@ class AliasedTableEnv(gym.Env):
             raise ValueError(f"action {action.tolist()} is not finite; accepted: finite values "
                              "in [-1, 1] (larger ones are clipped)")
         action = np.clip(action, -1.0, 1.0)
-        target = np.clip(action[:2], -AGENT_LIMIT, AGENT_LIMIT)
         self._set_gripper(action[2] > 0)
-        # Controller: straight toward the target, at most MAX_SPEED per control step.
         pos = np.array(self.agent.position)
-        delta = target - pos
-        dist = float(np.hypot(*delta))
-        if dist > MAX_SPEED:
-            delta *= MAX_SPEED / dist
+        delta = move_toward(pos, action[:2])
         self.agent.velocity = tuple(delta / CONTROL_DT)
         h = CONTROL_DT / PHYSICS_SUBSTEPS
         for _ in range(PHYSICS_SUBSTEPS):
@@ -445,7 +455,7 @@ class AliasedTableEnv(gym.Env):
         """Which intent id a proposed chunk of actions (H, 3) heads for, judged from the true
         state now (the mode-switching analysis uses it).
 
-        The chunk is run through the gripper and the speed-limited controller (no physics:
+        The chunk is run through the gripper and the controller (``move_toward``; no physics:
         a held object moves with the gripper). The first decisive event names the intent:
         releasing the held object on the destination of intent z gives z; otherwise, if the
         object is held at the chunk's end, the intent whose destination the carry got closest
@@ -470,9 +480,7 @@ class AliasedTableEnv(gym.Env):
             elif not close and holding:
                 off = np.abs(dests - pos).max(axis=1)
                 return int(np.argmin(off)) if off.min() <= REST_TOL else -1
-            delta = np.clip(a[:2], -AGENT_LIMIT, AGENT_LIMIT) - pos
-            dist = float(np.hypot(*delta))
-            pos = pos + (delta * (MAX_SPEED / dist) if dist > MAX_SPEED else delta)
+            pos = pos + move_toward(pos, a[:2])
         if not holding:  # it never held the object (a release returned above)
             return self._idle_intent()
         progress = np.hypot(*(held_from - dests).T) - np.hypot(*(pos - dests).T)
@@ -748,10 +756,9 @@ class Demos:
 
 
 def _source_hash() -> str:
-    """Short hash of this file: demos cached by another version are collected again."""
-    import hashlib
-    with open(__file__, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()[:16]
+    """Short hash of this file's code that can change a demo (docstrings, comments and the
+    filmstrip left out): demos cached by other task code are collected again."""
+    return code_hash([__file__], PRESENTATION)
 
 
 def episode_seeds(seed: int, n: int, split: str = "train") -> list[int]:
@@ -903,94 +910,6 @@ def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
     fig.tight_layout()
     fig.savefig(out, dpi=150)
     plt.close(fig)
-
-
-# ----------------------------------------------------------------------------- analysis helpers for the notebooks
-# Used by notebooks/ (and tests/test_notebooks.py); nothing above depends on them.
-def planned_path(start, actions) -> np.ndarray:
-    """Where the gripper would go if it executed ``actions`` (H, 3) from position ``start``
-    (x, y), e.g. ``env.unwrapped.agent.position``: positions (H + 1, 2), row 0 = ``start``.
-
-    An action's first two numbers are a *target*, not a step: each control step the
-    controller moves straight toward the (clipped) target by at most MAX_SPEED, exactly as
-    ``step`` does (physics is not needed: the gripper is kinematic). So a chunk whose targets
-    lie far away is a path of H steps of length MAX_SPEED, and a chunk whose targets sit on
-    the gripper stays put. The expert's carry targets are the destination itself, so the mean
-    of a chunk toward A and one toward B targets the midpoint between A and B: a path toward
-    a place that is neither destination, where it stops."""
-    actions = np.asarray(actions, dtype=np.float64)
-    if actions.ndim != 2 or actions.shape[1] != 3 or not np.all(np.isfinite(actions)):
-        raise ValueError(f"actions have shape {actions.shape}; accepted: finite (H, 3)")
-    pos = np.array(tuple(start), dtype=np.float64).reshape(2)
-    path = [pos.copy()]
-    for a in np.clip(actions, -1.0, 1.0):
-        delta = np.clip(a[:2], -AGENT_LIMIT, AGENT_LIMIT) - pos
-        dist = float(np.hypot(*delta))
-        pos = pos + (delta * (MAX_SPEED / dist) if dist > MAX_SPEED else delta)
-        path.append(pos.copy())
-    return np.stack(path)
-
-
-def aliased_frames(task: str, seed: int = 0, image_size: int = DEFAULT_IMAGE_SIZE,
-                   centre: bool = False) -> dict:
-    """Frames of different intents that look the same: why the current frame is not enough.
-
-    Back-and-forth tasks: one expert episode (reset ``seed``); among its frames inside the
-    ambiguity windows, the pair with different intents (one on the way out, one on the way
-    back) whose pixels differ least, preferring, among equally close pairs, the one whose
-    gripper is farthest from both places (mid-carry). Crossing-path tasks: the expert episodes
-    of one layout (``seed``) from every start place (``options={"start_place": k}``), and the
-    same choice among frames of different episodes. ``centre=True`` (MoveBlockToOppositeGrid
-    only): the four frames at the centre crossing (num_intents 4), one per start place.
-
-    Returns {"images": (n, S, S, 3) uint8, "intents", "steps", "starts" (start place of each
-    frame's episode), "proprio" (n, 3), "num_intents", "max_abs_diff": the largest difference
-    of any pixel channel between any two of the frames, in 0..255 units}."""
-    env_id = resolve_task(task)
-    spec = TASKS[env_id]
-    env = make_env(env_id, image_size=image_size)
-    starts = [None] if spec.family == "back_and_forth" else None
-    if starts is None:
-        env.reset(seed=seed)
-        starts = list(range(len(env.unwrapped.places)))
-    if centre and spec.name != "MoveBlockToOppositeGrid":
-        raise ValueError(f"centre=True on {spec.name}; accepted only on MoveBlockToOppositeGrid")
-    env.reset(seed=seed)
-    places = env.unwrapped.places.copy()
-    env.close()
-    frames = []  # (image, intent, step, start, proprio, num_intents)
-    for k in starts:
-        records, _ = run_expert_episode(env_id, seed, image_size,
-                                        options=None if k is None else {"start_place": k})
-        for t, rec in enumerate(records):
-            info = rec["info"]
-            if info["ambiguous"] and (not centre or info["num_intents"] == 4):
-                frames.append((rec["obs"]["image"], info["intent"], t, k, rec["obs"]["proprio"],
-                               info["num_intents"]))
-    if centre:
-        picked = frames
-    else:
-        imgs = np.stack([f[0] for f in frames]).astype(np.int16)
-        intents = np.array([f[1] for f in frames])
-        starts_arr = np.array([-1 if f[3] is None else f[3] for f in frames])
-        flat = imgs.reshape(len(imgs), -1)
-        diff = np.stack([np.abs(flat - row).max(1) for row in flat])  # L-inf, one row at a time
-        valid = (intents[:, None] != intents[None]) & (spec.family == "back_and_forth"
-                                                       or starts_arr[:, None] != starts_arr[None])
-        if not valid.any():
-            raise ValueError(f"{spec.name}, seed {seed}: no two window frames of different intents")
-        best = diff[valid].min()
-        xy = np.stack([f[4][:2] for f in frames])
-        clearance = np.min(np.hypot(*(xy[:, None] - places[None]).transpose(2, 0, 1)), axis=1)
-        score = np.where(valid & (diff <= best), np.minimum(clearance[:, None], clearance[None]), -np.inf)
-        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
-        picked = [frames[i], frames[j]]
-    images = np.stack([f[0] for f in picked])
-    wide = images.astype(np.int16).reshape(len(images), -1)
-    return {"images": images, "intents": [int(f[1]) for f in picked], "steps": [f[2] for f in picked],
-            "starts": [f[3] for f in picked], "proprio": np.stack([f[4] for f in picked]),
-            "num_intents": [int(f[5]) for f in picked],
-            "max_abs_diff": int(max(np.abs(wide - row).max() for row in wide))}
 
 
 def main(argv=None) -> None:

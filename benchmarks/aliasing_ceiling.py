@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import toy_env  # noqa: E402
-from train_toy import wilson_interval  # noqa: E402
+from evaluation import wilson_interval  # noqa: E402
 
 ON_LINE_TOL = 1e-6 + toy_env.MAX_SPEED / 2  # how far off a place-to-place line still counts
 

@@ -74,11 +74,11 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
     sys.path.insert(0, ROOT)
     import numpy as np
     import torch
-    import intentvla_mini as M
+    import intentvla_mini as ivm
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    policy = M.IntentVLAPolicy(M.IntentVLAConfig(**spec)).eval()
+    policy = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(**spec)).eval()
     rng = np.random.default_rng(0)
     S = policy.config.image_size
     obs = [{"image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
@@ -135,10 +135,10 @@ def main(argv=None) -> None:
           f"(target >= 1.3x), peak memory {intent['peak_mib']:.2f} vs {raw16['peak_mib']:.2f} MiB "
           f"({'lower' if intent['peak_mib'] < raw16['peak_mib'] else 'NOT lower'})")
     sys.path.insert(0, ROOT)
-    import intentvla_mini as M
+    import intentvla_mini as ivm
     print("\nParameters per variant (default config; frozen history encoder included):")
-    for variant in M.VARIANTS:
-        c = M.IntentVLAPolicy(M.IntentVLAConfig(variant=variant)).parameter_counts()
+    for variant in ivm.VARIANTS:
+        c = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant)).parameter_counts()
         parts = ", ".join(f"{k} {v:,d}" for k, v in c.items() if k not in ("total", "trainable"))
         print(f"  {variant:12s} total {c['total']:9,d}  trainable {c['trainable']:9,d}   ({parts})")
 

@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import intentvla_mini as M  # noqa: E402
+import intentvla_mini as ivm  # noqa: E402
+import train_toy as tt  # noqa: E402
 import toy_env  # noqa: E402
 
 TASK = "IntentVLAMini/MoveBlockOutAndBack-v0"
@@ -50,26 +51,27 @@ def run(name: str, demos, train_eps, test_eps, args) -> dict:
     if variant == "intent":
         kw.update(history_encoder=parts[1], freeze_history_encoder=parts[2] == "frozen")
     torch.manual_seed(args.seed)
-    policy = M.IntentVLAPolicy(M.IntentVLAConfig(**kw))
-    policy.set_normalization(M.IntentVLAPolicy.compute_normalization(demos))
+    policy = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(**kw))
+    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(demos.proprio, demos.actions))
     t0 = time.time()
     note = ""
     if variant == "intent" and parts[2] == "frozen":
         train_rows = np.isin(demos.episode, train_eps)
-        pre = M.pretrain_history_encoder(policy, demos.images[train_rows], demos.geometry[train_rows],
+        pre = tt.pretrain_history_encoder(policy, demos.images[train_rows], demos.geometry[train_rows],
                                          demos.episode[train_rows], demos.step[train_rows],
                                          frame_steps=args.frame_steps, window_steps=args.window_steps,
                                          seed=args.seed)
         fl, wl = pre["frame_loss"], pre["window_loss"]
         note = (f"pretrain {args.frame_steps} + {args.window_steps} steps in {pre['seconds']:.0f}s: frame loss "
                 f"{fl[0]:.3f} -> {np.mean(fl[-50:]):.3f}, window loss {wl[0]:.3f} -> {np.mean(wl[-50:]):.3f}")
-    data = M.DemoData(policy, demos)
-    train_rows, test_rows = data.rows(train_eps), data.rows(test_eps)
+    data = tt.DemoBatches(policy, [demos], args.batch_size)
+    train_rows = torch.from_numpy(np.flatnonzero(np.isin(demos.episode, train_eps)))
+    test_rows = torch.from_numpy(np.flatnonzero(np.isin(demos.episode, test_eps)))
     gen = torch.Generator().manual_seed(args.seed + 1)
     test_rows = test_rows[torch.randperm(len(test_rows), generator=gen)[: args.eval_rows]]
     amb = torch.as_tensor(np.asarray(demos.ambiguous)[test_rows.numpy()])
     test_all, test_amb = data.batch(test_rows), data.batch(test_rows[amb])
-    opt = M.make_optimizer(policy.parameters(), args.lr)
+    opt = tt.make_optimizer(policy.parameters(), args.lr)
     curve = []
     steps = args.steps if policy.config.freeze_history_encoder or variant != "intent" else args.joint_steps
     for it in range(1, steps + 1):

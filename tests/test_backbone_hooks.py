@@ -16,7 +16,7 @@ import torch
 import torch.nn as nn
 
 import intentvla_backbones as ivb
-import intentvla_mini as M
+import intentvla_mini as ivm
 import train_toy as tt
 
 torch.set_num_threads(2)
@@ -31,7 +31,7 @@ TINY = dict(image_size=16, history_image_size=8, d_model=32, history_dim=32, n_h
 
 
 def tiny(variant="intent", **kw):
-    return M.IntentVLAConfig(variant=variant, **{**TINY, **kw})
+    return ivm.IntentVLAConfig(variant=variant, **{**TINY, **kw})
 
 
 def make_demos(n_episodes=2, T=6, size=16, seed=0):
@@ -48,12 +48,12 @@ def make_demos(n_episodes=2, T=6, size=16, seed=0):
 
 def one_training_step(policy, demos):
     """Normalise, batch all rows, one AdamW step. Returns the parameters before the step."""
-    policy.set_normalization(M.IntentVLAPolicy.compute_normalization(demos))
-    data = M.DemoData(policy, demos)
+    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
+    data = tt.DemoBatches(policy, [demos], 4)
     before = {k: v.detach().clone() for k, v in policy.named_parameters()}
-    opt = M.make_optimizer(policy.parameters(), 1e-2)
+    opt = tt.make_optimizer(policy.parameters(), 1e-2)
     policy.train()
-    loss = policy.compute_loss(data.batch(data.rows()))
+    loss = policy.compute_loss(data.batch(torch.arange(len(data))))
     assert loss.dtype == torch.float32 and torch.isfinite(loss)
     opt.zero_grad()
     loss.backward()
@@ -63,41 +63,41 @@ def one_training_step(policy, demos):
 
 def changed(policy, before, prefix):
     """Whether any parameter under ``prefix`` moved in the step."""
-    names = [k for k in before if k.startswith(prefix)]
+    names = [k for k in before if k.startswith("model." + prefix)]
     assert names, prefix
     return any(not torch.equal(before[k], dict(policy.named_parameters())[k]) for k in names)
 
 
 # ----------------------------------------------------------------------------- registries
-@pytest.mark.parametrize("field, registry", [("context_encoder", M.CONTEXT_ENCODER_REGISTRY),
-                                             ("history_encoder", M.HISTORY_ENCODER_REGISTRY)])
+@pytest.mark.parametrize("field, registry", [("context_encoder", ivm.CONTEXT_ENCODER_REGISTRY),
+                                             ("history_encoder", ivm.HISTORY_ENCODER_REGISTRY)])
 def test_an_unknown_backbone_name_lists_the_registered_ones(field, registry):
     with pytest.raises(ValueError) as err:
         tiny(**{field: "resnet9000"})
     assert f"{field}='resnet9000'" in str(err.value)
     assert str(tuple(registry)) in str(err.value)
-    assert {"toy", "qwen3_vl"} <= set(M.CONTEXT_ENCODER_REGISTRY)
-    assert {"vggt_mini", "cnn", "timm_vit_reg", "vggt"} <= set(M.HISTORY_ENCODER_REGISTRY)
+    assert {"toy", "qwen3_vl"} <= set(ivm.CONTEXT_ENCODER_REGISTRY)
+    assert {"vggt_mini", "cnn", "timm_vit_reg", "vggt"} <= set(ivm.HISTORY_ENCODER_REGISTRY)
     with pytest.raises(ValueError, match=r"resnet9000.*accepted: a registered name \("):  # the flag too
-        tt.TrainConfig(**{field: "resnet9000"}).validate()
+        tt.config_from_args(tt.build_parser().parse_args(["--" + field.replace("_", "-"), "resnet9000"]))
 
 
 def test_registering_a_taken_name_is_refused_and_bad_kwargs_are_named():
     with pytest.raises(ValueError, match=r"'toy' is already registered .*replace=True"):
-        M.register_context_encoder("toy", lambda cfg, n: None)
+        ivm.register_context_encoder("toy", lambda cfg, n: None)
     with pytest.raises(ValueError, match=r"history_encoder_kwargs=\{'depth': 3\}; accepted: \{\} for the toy"):
-        M.IntentVLAPolicy(tiny(history_encoder_kwargs={"depth": 3}))
+        ivm.IntentVLAPolicy(tiny(history_encoder_kwargs={"depth": 3}))
     with pytest.raises(ValueError, match=r"context_encoder_kwargs=.*accepted: a JSON object"):
         tiny(context_encoder_kwargs={"f": object()})
-    with pytest.raises(ValueError, match=r"history_encoder_kwargs='\[1\]'; accepted: a JSON object"):
-        tt.TrainConfig(history_encoder_kwargs="[1]").validate()
+    with pytest.raises(SystemExit):  # the flag: argparse names it and exits with status 2
+        tt.build_parser().parse_args(["--history-encoder-kwargs", "[1]"])
 
 
 def test_train_toy_flags_reach_the_model_config():
     args = tt.build_parser().parse_args(
         ["--history-encoder", "cnn", "--history-encoder-kwargs", "{}", "--context-encoder", "toy",
          "--freeze-context-encoder", "--autocast-dtype", "bf16", "--device", "cpu", "--history-dim", "48"])
-    model = tt.model_config("intent", tt.TrainConfig(**vars(args)))
+    model = tt.config_from_args(args).model_config("intent")
     assert (model.history_encoder, model.context_encoder, model.freeze_context_encoder,
             model.autocast_dtype, model.device, model.history_dim) == ("cnn", "toy", True, "bf16", "cpu", 48)
 
@@ -134,11 +134,11 @@ def plug(monkeypatch):
 
 
 def test_a_context_encoder_of_the_wrong_width_fails_at_construction(plug):
-    plug(M.CONTEXT_ENCODER_REGISTRY, "too_narrow", lambda cfg, n, **kw: WrongContext(cfg, n, **kw))
+    plug(ivm.CONTEXT_ENCODER_REGISTRY, "too_narrow", lambda cfg, n, **kw: WrongContext(cfg, n, **kw))
     with pytest.raises(ValueError, match=r"context encoder 'too_narrow': F_t has shape \(1, 256, 24\); "
                                          r"expected \(1, N, d_model = 32\)"):
-        M.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 24}))
-    M.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 32}))
+        ivm.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 24}))
+    ivm.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 32}))
 
 
 @pytest.mark.parametrize("kwargs, pattern", [
@@ -146,20 +146,20 @@ def test_a_context_encoder_of_the_wrong_width_fails_at_construction(plug):
     ({"tokens_per_frame": 5, "width": 48}, r"U_t has shape \(1, 20, 48\) for K = 4 frames; expected .* = \(1, 20, 32\)"),
 ], ids=["token count", "width"])
 def test_a_history_encoder_of_the_wrong_size_fails_at_construction(plug, kwargs, pattern):
-    plug(M.HISTORY_ENCODER_REGISTRY, "wrong", lambda cfg, **kw: WrongHistory(cfg, **kw))
+    plug(ivm.HISTORY_ENCODER_REGISTRY, "wrong", lambda cfg, **kw: WrongHistory(cfg, **kw))
     with pytest.raises(ValueError, match=r"history encoder 'wrong': " + pattern):
-        M.IntentVLAPolicy(tiny(history_encoder="wrong", history_encoder_kwargs=kwargs))
+        ivm.IntentVLAPolicy(tiny(history_encoder="wrong", history_encoder_kwargs=kwargs))
     with pytest.raises(ValueError, match=r"history_encoder='wrong'; accepted: one with per-frame tokens"):
-        M.IntentVLAPolicy(tiny("memory", history_encoder="wrong", history_encoder_kwargs={"tokens_per_frame": 5}))
+        ivm.IntentVLAPolicy(tiny("memory", history_encoder="wrong", history_encoder_kwargs={"tokens_per_frame": 5}))
 
 
 def test_a_whole_window_encoder_trains_on_window_frames(plug):
     """A g_phi without the per-frame split (like vggt): no cache, batches carry the frames."""
-    plug(M.HISTORY_ENCODER_REGISTRY, "window", lambda cfg, **kw: WrongHistory(cfg, tokens_per_frame=5))
+    plug(ivm.HISTORY_ENCODER_REGISTRY, "window", lambda cfg, **kw: WrongHistory(cfg, tokens_per_frame=5))
     torch.manual_seed(0)
-    policy = M.IntentVLAPolicy(tiny(history_encoder="window"))
+    policy = ivm.IntentVLAPolicy(tiny(history_encoder="window"))
     before, data = one_training_step(policy, make_demos())
-    assert data.frame_tokens is None and "history_images" in data.batch(data.rows()[:2])
+    assert data.frame_tokens is None and "history_images" in data.batch(torch.arange(2))
     assert not changed(policy, before, "history_encoder.") and changed(policy, before, "fusion.")
     policy.eval()
     policy.reset()
@@ -168,24 +168,24 @@ def test_a_whole_window_encoder_trains_on_window_frames(plug):
 
 # ----------------------------------------------------------------------------- freeze, precision, device
 def test_freeze_flags_and_frozen_encoders_stay_in_eval_mode():
-    policy = M.IntentVLAPolicy(tiny(freeze_context_encoder=True))
-    assert not any(p.requires_grad for p in policy.context_encoder.parameters())
-    assert not any(p.requires_grad for p in policy.history_encoder.parameters())
-    assert all(p.requires_grad for p in policy.action_head.parameters())
+    policy = ivm.IntentVLAPolicy(tiny(freeze_context_encoder=True))
+    assert not any(p.requires_grad for p in policy.model.context_encoder.parameters())
+    assert not any(p.requires_grad for p in policy.model.history_encoder.parameters())
+    assert all(p.requires_grad for p in policy.model.action_head.parameters())
     policy.train()
-    assert policy.training and policy.action_head.training
-    assert not policy.context_encoder.training and not policy.history_encoder.training
+    assert policy.training and policy.model.action_head.training
+    assert not policy.model.context_encoder.training and not policy.model.history_encoder.training
     before, _ = one_training_step(policy, make_demos())
     assert not changed(policy, before, "context_encoder.") and changed(policy, before, "action_head.")
 
 
 def test_bf16_autocast_trains_and_samples_in_float32():
     torch.manual_seed(0)
-    policy = M.IntentVLAPolicy(tiny(autocast_dtype="bf16"))
+    policy = ivm.IntentVLAPolicy(tiny(autocast_dtype="bf16"))
     before, data = one_training_step(policy, make_demos())
     assert changed(policy, before, "fusion.")
     assert all(p.dtype == torch.float32 for p in policy.parameters())
-    chunks = policy.generate_chunks(data.batch(data.rows()[:2]), 2)
+    chunks = policy.generate_chunks(data.batch(torch.arange(2)), 2)
     assert chunks.dtype == torch.float32 and chunks.shape == (2, 2, 4, 3)
 
 
@@ -196,7 +196,7 @@ def test_device_and_precision_are_checked():
         tiny(device="gpu0")
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match=r"device='cuda'; accepted: cpu"):
-            M.IntentVLAPolicy(tiny(device="cuda"))
+            ivm.IntentVLAPolicy(tiny(device="cuda"))
 
 
 # ----------------------------------------------------------------------------- VGGT
@@ -219,7 +219,7 @@ def test_vggt_token_selection_keeps_camera_and_registers_of_every_frame():
 def test_the_vggt_adapter_without_its_package_says_how_to_install_it():
     with pytest.raises(ImportError, match=r"needs the vggt package: pip install git\+https://github.com/"
                                           r"facebookresearch/vggt \(it is not on PyPI"):
-        M.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=32))
+        ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=32))
 
 
 @pytest.fixture
@@ -259,8 +259,8 @@ def fake_vggt(monkeypatch):
 def test_the_vggt_adapter_trains_the_policy_with_a_frozen_aggregator(fake_vggt):
     torch.manual_seed(0)
     with pytest.raises(ValueError, match=r"history encoder 'vggt': U_t has shape \(1, 20, 32\) .* = \(1, 20, 64\)"):
-        M.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=64, history_encoder_kwargs={"image_size": 28}))
-    policy = M.IntentVLAPolicy(tiny(history_encoder="vggt", history_encoder_kwargs={"image_size": 28}))
+        ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=64, history_encoder_kwargs={"image_size": 28}))
+    policy = ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_encoder_kwargs={"image_size": 28}))
     before, data = one_training_step(policy, make_demos())
     assert data.frame_tokens is None
     assert not changed(policy, before, "history_encoder.") and changed(policy, before, "history_projection.")
@@ -278,7 +278,7 @@ def extra(module):
 def test_a_missing_extra_is_named():
     with pytest.raises(ImportError, match=r"'qwen3_vl' backbone needs the package 'transformers', from the "
                                           r"optional extra: pip install -r requirements-backbones.txt"):
-        M.IntentVLAPolicy(tiny("frame", context_encoder="qwen3_vl", context_encoder_kwargs={"config": {}}))
+        ivm.IntentVLAPolicy(tiny("frame", context_encoder="qwen3_vl", context_encoder_kwargs={"config": {}}))
 
 
 def tiny_qwen3_vl_config(d=32):
@@ -323,7 +323,7 @@ def test_qwen3_vl_patches_match_the_transformers_image_processor():
 def test_qwen3_vl_context_encoder_trains_the_whole_policy(word_tokenizer):
     torch.manual_seed(0)
     kwargs = {"config": tiny_qwen3_vl_config(), "tokenizer": word_tokenizer}
-    policy = M.IntentVLAPolicy(tiny(context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
+    policy = ivm.IntentVLAPolicy(tiny(context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
     assert policy.tokenize([INSTR]).tolist()[0][:2] == [7, 8]  # "push the" in the word tokenizer's vocab
     before, data = one_training_step(policy, make_demos())
     assert changed(policy, before, "context_encoder.vlm.language_model.")  # q_psi trains (as the paper)
@@ -333,14 +333,14 @@ def test_qwen3_vl_context_encoder_trains_the_whole_policy(word_tokenizer):
     policy.reset()
     assert policy.select_action({"image": make_demos()["images"][0], "proprio": np.zeros(3)}).shape == (3,)
     # the raw-history baseline feeds its past frames as more images; a frozen VLM must match d_model
-    raw = M.IntentVLAPolicy(tiny("raw_last", context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
-    raw.set_normalization(M.IntentVLAPolicy.compute_normalization(make_demos()))
-    assert torch.isfinite(raw.compute_loss(M.DemoData(raw, make_demos()).batch(torch.arange(3))))
+    raw = ivm.IntentVLAPolicy(tiny("raw_last", context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
+    raw.set_normalization(ivm.IntentVLAPolicy.compute_normalization(make_demos()["proprio"], make_demos()["actions"]))
+    assert torch.isfinite(raw.compute_loss(tt.DemoBatches(raw, [make_demos()], 4).batch(torch.arange(3))))
     with pytest.raises(ValueError, match=r"hidden size 32 != d_model 64 with freeze_context_encoder=True"):
-        M.IntentVLAPolicy(tiny("frame", d_model=64, freeze_context_encoder=True, context_encoder="qwen3_vl",
+        ivm.IntentVLAPolicy(tiny("frame", d_model=64, freeze_context_encoder=True, context_encoder="qwen3_vl",
                                context_encoder_kwargs=kwargs))
-    projected = M.IntentVLAPolicy(tiny("frame", d_model=64, context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
-    assert isinstance(projected.context_encoder.proj, nn.Linear)
+    projected = ivm.IntentVLAPolicy(tiny("frame", d_model=64, context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
+    assert isinstance(projected.model.context_encoder.proj, nn.Linear)
 
 
 def test_timm_vit_with_registers_is_a_frozen_history_encoder():
@@ -349,13 +349,13 @@ def test_timm_vit_with_registers_is_a_frozen_history_encoder():
     vit = {"model_name": "vit_small_patch14_reg4_dinov2", "image_size": 16,
            "model_kwargs": {"patch_size": 8, "embed_dim": 32, "depth": 1, "num_heads": 2}}
     with pytest.raises(ValueError, match=r"gives tokens of width 32; config.history_dim = 64; accepted: history_dim = 32"):
-        M.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit, history_dim=64))
+        ivm.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit, history_dim=64))
     with pytest.raises(ValueError, match=r"has class token True and 0 register tokens"):
-        M.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs={
+        ivm.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs={
             **vit, "model_name": "vit_tiny_patch16_224"}))
-    policy = M.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit))
+    policy = ivm.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit))
     demos = make_demos()
-    M.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"], demos["step"],
+    tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"], demos["step"],
                                frame_steps=1, window_steps=1, frame_batch=4, window_batch=4)
     before, data = one_training_step(policy, demos)
     assert data.frame_tokens.shape == (len(demos["images"]), 5, 32)  # per-frame stage cached

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-import intentvla_mini as M
+import intentvla_mini as ivm
+import train_toy as tt
 
 torch.set_num_threads(2)
 
@@ -23,7 +24,7 @@ TINY = dict(image_size=16, history_image_size=8, d_model=32, history_dim=32, n_h
 
 
 def tiny(variant="intent", **kw):
-    return M.IntentVLAConfig(variant=variant, **{**TINY, **kw})
+    return ivm.IntentVLAConfig(variant=variant, **{**TINY, **kw})
 
 
 def frame_at(x: float, size: int = 16) -> np.ndarray:
@@ -63,13 +64,13 @@ def obs_of(demos, i):
 
 def build(variant, demos=None, **kw):
     torch.manual_seed(0)
-    policy = M.IntentVLAPolicy(tiny(variant, **kw))
+    policy = ivm.IntentVLAPolicy(tiny(variant, **kw))
     demos = make_demos() if demos is None else demos
-    policy.set_normalization(M.IntentVLAPolicy.compute_normalization(demos))
-    if policy.history_encoder is not None:  # the default route: pretrained, then frozen
-        M.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"],
+    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
+    if policy.model.history_encoder is not None:  # the default route: pretrained, then frozen
+        tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"],
                                    demos["step"], frame_steps=2, window_steps=2, frame_batch=4, window_batch=4)
-    return policy, M.DemoData(policy, demos), demos
+    return policy, tt.DemoBatches(policy, [demos], batch_size=4), demos
 
 
 # ----------------------------------------------------------------------------- config checks
@@ -86,46 +87,46 @@ def build(variant, demos=None, **kw):
 ])
 def test_config_rejects_bad_values(kw, pattern):
     with pytest.raises(ValueError, match=pattern):
-        M.IntentVLAConfig(**kw)
+        ivm.IntentVLAConfig(**kw)
 
 
 def test_config_json_round_trip_and_unknown_fields():
     cfg = tiny("raw_uniform")
-    assert M.IntentVLAConfig.from_dict(cfg.to_dict()) == cfg
+    assert ivm.IntentVLAConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match=r"unknown config fields \['colour'\]"):
-        M.IntentVLAConfig.from_dict({**cfg.to_dict(), "colour": 1})
+        ivm.IntentVLAConfig.from_dict({**cfg.to_dict(), "colour": 1})
 
 
 def test_defaults_are_cpu_sized():
-    for variant in M.VARIANTS:
-        p = M.IntentVLAPolicy(M.IntentVLAConfig(variant=variant))
+    for variant in ivm.VARIANTS:
+        p = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant))
         total = p.parameter_counts()["total"]
         assert 1e5 <= total <= 2e6, (variant, total)
         assert (p.config.chunk_size, p.config.n_action_steps, p.config.num_inference_steps) == (8, 4, 4)
-    assert M.IntentVLAConfig().history_k == 16
+    assert ivm.IntentVLAConfig().history_k == 16
 
 
 # ----------------------------------------------------------------------------- windows
 def test_window_rules_with_episode_start_padding():
-    assert M.WindowSpec(4, "last").steps(2).tolist() == [[0, 0, 0, 1]]
-    assert M.WindowSpec(4, "last").steps(10).tolist() == [[6, 7, 8, 9]]
-    assert M.WindowSpec(4, "uniform", span=16).steps(20).tolist() == [[4, 9, 14, 19]]
-    assert M.WindowSpec(3, "stride", stride=2).steps(10).tolist() == [[5, 7, 9]]
-    assert M.WindowSpec(5, "current").steps(7).tolist() == [[7]]
-    assert M.WindowSpec(2, "last", include_current=True).steps(5).tolist() == [[3, 4, 5]]
+    assert ivm.WindowSpec(4, "last").steps(2).tolist() == [[0, 0, 0, 1]]
+    assert ivm.WindowSpec(4, "last").steps(10).tolist() == [[6, 7, 8, 9]]
+    assert ivm.WindowSpec(4, "uniform", span=16).steps(20).tolist() == [[4, 9, 14, 19]]
+    assert ivm.WindowSpec(3, "stride", stride=2).steps(10).tolist() == [[5, 7, 9]]
+    assert ivm.WindowSpec(5, "current").steps(7).tolist() == [[7]]
+    assert ivm.WindowSpec(2, "last", include_current=True).steps(5).tolist() == [[3, 4, 5]]
     episode = np.array([0, 0, 0, 1, 1])
     step = np.array([0, 1, 2, 0, 1])
-    assert M.history_indices(episode, step, M.WindowSpec(2, "last")).tolist() == [[0, 0], [0, 0], [0, 1], [3, 3], [3, 3]]
-    assert M.chunk_indices(episode, step, 3).tolist() == [[0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4]]
+    assert ivm.history_indices(episode, step, ivm.WindowSpec(2, "last")).tolist() == [[0, 0], [0, 0], [0, 1], [3, 3], [3, 3]]
+    assert ivm.chunk_indices(episode, step, 3).tolist() == [[0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4]]
     with pytest.raises(ValueError, match="contiguous"):
-        M.history_indices(np.array([0, 0, 1]), np.array([0, 2, 0]), M.WindowSpec(2))
+        ivm.history_indices(np.array([0, 0, 1]), np.array([0, 2, 0]), ivm.WindowSpec(2))
 
 
 @pytest.mark.parametrize("variant, window", [("intent", "last"), ("intent", "stride"),
                                              ("raw_uniform", "last"), ("memory", "last")])
 def test_select_action_sees_the_training_history(variant, window):
     """At every step of an episode, the history select_action feeds the model equals the one
-    DemoData builds for that dataset row: training and inference use one window rule."""
+    DemoBatches builds for that dataset row: training and inference use one window rule."""
     policy, data, demos = build(variant, history_window=window)
     policy.reset()
     for t in range(10):
@@ -143,19 +144,19 @@ def test_spatial_softmax_finds_a_peak():
     maps = torch.full((1, 2, 5, 9), -30.0)
     maps[0, 0, 4, 0] = 30.0  # bottom-left pixel: x = -1, y = +1 (rows grow downward)
     maps[0, 1, 2, 4] = 30.0  # the centre
-    xy = M.SpatialSoftmax()(maps).view(2, 2).T  # (maps, [x, y])
+    xy = ivm.SpatialSoftmax()(maps).view(2, 2).T  # (maps, [x, y])
     torch.testing.assert_close(xy, torch.tensor([[-1.0, 1.0], [0.0, 0.0]]), atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("variant", M.VARIANTS)
+@pytest.mark.parametrize("variant", ivm.VARIANTS)
 def test_shapes_every_variant(variant):
     policy, data, demos = build(variant)
     batch = data.batch(torch.arange(6))
-    context, mask, proprio = policy.encode_context(batch)
+    context, mask = policy.model.encode_context(policy.model_batch(batch))
     per_frame = 4 + 3  # (16 / 8)^2 patch tokens + 3 keypoint tokens
-    n_ctx = per_frame * (1 + (2 if variant in M.RAW_VARIANTS else 0)) + len(INSTR.split()) + 1
+    n_ctx = per_frame * (1 + (2 if variant in ivm.RAW_VARIANTS else 0)) + len(INSTR.split()) + 1
     n_ctx += 1 if variant in ("intent", "oracle") else 0
-    assert context.shape == (6, n_ctx, 32) and mask is None and proprio.shape == (6, 3)
+    assert context.shape == (6, n_ctx, 32) and mask is None
     loss = policy.compute_loss(batch)
     assert loss.dim() == 0 and torch.isfinite(loss)
     assert policy.generate_chunks(batch, 3).shape == (6, 3, 4, 3)
@@ -178,7 +179,7 @@ def test_intent_ablations_run(kw, n_ctx):
     policy, data, demos = build("intent", **kw)
     batch = data.batch(torch.arange(3))
     assert ("history_tokens" in batch) == policy.config.freeze_history_encoder
-    assert policy.encode_context(batch)[0].shape == (3, n_ctx, 32)
+    assert policy.model.encode_context(policy.model_batch(batch))[0].shape == (3, n_ctx, 32)
     assert torch.isfinite(policy.compute_loss(batch))
     policy.reset()
     policy.select_action(obs_of(demos, 0))
@@ -202,11 +203,11 @@ def test_instructions_of_different_lengths_are_padded_and_masked():
     assert policy.tokenizer.max_len == 6
     short = {**data.batch(torch.arange(3)), "instruction_ids": policy.tokenize(["push it"] * 3)}
     assert short["instruction_ids"][0].tolist()[2:] == [0, 0, 0, 0]
-    context, mask, _ = policy.encode_context(short)
+    context, mask = policy.model.encode_context(policy.model_batch(short))
     assert mask is not None and mask.shape == context.shape[:2] and int(mask.sum(1)[0]) == 4
     assert torch.isfinite(policy.compute_loss(short))
     with pytest.raises(ValueError, match="outside the vocabulary"):
-        M.DemoData(policy, {**demos, "instruction": "lift the cup"})
+        tt.DemoBatches(policy, [{**demos, "instruction": "lift the cup"}], 4)
 
 
 def test_bad_inputs_raise_value_errors_naming_them():
@@ -243,13 +244,13 @@ def test_bad_inputs_raise_value_errors_naming_them():
     nan_demos = {**demos, "actions": demos["actions"].copy()}
     nan_demos["actions"][3, 0] = np.nan
     with pytest.raises(ValueError, match=r"demos\['actions'\]: contains NaN"):
-        M.DemoData(policy, nan_demos)
+        tt.DemoBatches(policy, [nan_demos], 4)
 
 
 # ----------------------------------------------------------------------------- equations
 def test_gate_closed_gives_exactly_f():
     torch.manual_seed(0)
-    fusion = M.GatedCrossAttentionFusion(16, 2, gate_init=0.0)
+    fusion = ivm.GatedCrossAttentionFusion(16, 2, gate_init=0.0)
     feats, u = torch.randn(3, 7, 16), torch.randn(3, 10, 16)
     assert torch.sigmoid(fusion.alpha).item() == 0.5  # the documented initial value
     assert not torch.allclose(fusion(feats, u), feats)  # an open gate changes F
@@ -262,12 +263,12 @@ def test_flow_loss_matches_hand_computation():
     actions = torch.tensor([[[1.0, -1.0], [0.5, 0.0]]])  # (B=1, H=2, d_a=2)
     noise = torch.tensor([[[0.0, 1.0], [-0.5, 2.0]]])
     s = torch.tensor([0.25])
-    x = M.flow_interpolate(noise, actions, s)
+    x = ivm.flow_interpolate(noise, actions, s)
     # X_s = (1 - s) eps + s tau, element by element
     torch.testing.assert_close(x, torch.tensor([[[0.25, 0.5], [-0.25, 1.5]]]))
     velocity = torch.tensor([[[1.0, -2.0], [0.0, 0.0]]])
     # target tau - eps = [[1, -2], [1, -2]]; errors [[0, 0], [-1, 2]]; mean of squares = 5 / 4
-    assert M.flow_matching_loss(velocity, actions, noise).item() == pytest.approx(1.25)
+    assert ivm.flow_matching_loss(velocity, actions, noise).item() == pytest.approx(1.25)
 
 
 def test_euler_sampler_closed_forms():
@@ -275,15 +276,15 @@ def test_euler_sampler_closed_forms():
     c = torch.tensor([0.3, -0.7])
     for n in (1, 4, 10):
         # constant field: x_N = x_0 + c
-        torch.testing.assert_close(M.euler_sample(lambda x, s: c.expand_as(x), x0, n), x0 + c)
+        torch.testing.assert_close(ivm.euler_sample(lambda x, s: c.expand_as(x), x0, n), x0 + c)
         # v = s c: Euler sums (1/N) sum_k (k/N) c = c (N - 1) / (2N)
-        out = M.euler_sample(lambda x, s: s[:, None] * c, x0, n)
+        out = ivm.euler_sample(lambda x, s: s[:, None] * c, x0, n)
         torch.testing.assert_close(out, x0 + c * (n - 1) / (2 * n))
         # v = lam x: x_N = x_0 (1 + lam / N)^N
-        torch.testing.assert_close(M.euler_sample(lambda x, s: -0.5 * x, x0, n), x0 * (1 - 0.5 / n) ** n)
+        torch.testing.assert_close(ivm.euler_sample(lambda x, s: -0.5 * x, x0, n), x0 * (1 - 0.5 / n) ** n)
     # the ideal conditional field of flow matching, (tau - x) / (1 - s), lands exactly on tau
     tau = torch.tensor([[0.2, -0.9], [1.0, 0.0]])
-    out = M.euler_sample(lambda x, s: (tau - x) / (1 - s[:, None]), x0, 4)
+    out = ivm.euler_sample(lambda x, s: (tau - x) / (1 - s[:, None]), x0, 4)
     torch.testing.assert_close(out, tau)
 
 
@@ -297,7 +298,7 @@ def _ks_statistic(samples: np.ndarray, cdf) -> float:
 def test_flow_time_sampler_matches_its_beta_law():
     torch.manual_seed(0)
     n, cap, alpha = 20000, 0.999, 1.5
-    s = M.sample_flow_time(n).numpy()
+    s = ivm.sample_flow_time(n).numpy()
     assert s.min() >= 0 and s.max() < 1
     law = lambda x: 1 - (cap * (1 - np.clip(x, 0, 1))) ** alpha  # u ~ Beta(1.5, 1), s = (cap - u) / cap
     critical = 1.63 / math.sqrt(n)  # KS at the 1% level
@@ -325,27 +326,27 @@ def test_history_changes_intent_chunks_not_frame_chunks():
     assert np.abs(out["intent", "right"] - out["intent", "left"]).max() > 1e-5
 
 
-@pytest.mark.parametrize("kind", M.HISTORY_ENCODERS)
+@pytest.mark.parametrize("kind", ivm.TOY_HISTORY_ENCODERS)
 def test_only_camera_and_register_tokens_leave_the_history_encoder(kind):
     for image_size, hist_size in ((16, 8), (32, 16)):  # 4 vs 16 patches per frame: still 5 tokens
         cfg = tiny(history_encoder=kind, image_size=image_size, history_image_size=hist_size)
-        enc = M.build_history_encoder(cfg)
+        enc = ivm.build_history_encoder(cfg)
         frames = torch.rand(2, cfg.history_k, 3, image_size, image_size)
         assert enc(frames).shape == (2, 5 * cfg.history_k, cfg.history_dim)
         assert enc.encode_frames(frames[0]).shape == (cfg.history_k, 5, cfg.history_dim)
     policy, data, _ = build("intent", history_encoder=kind)
     assert policy.encode_history_frames(data.images).shape == (len(data), 5, 32)
-    assert policy.history_encoder.pretrain_steps.item() == 4
+    assert policy.model.history_encoder.pretrain_steps.item() == 4
 
 
-@pytest.mark.parametrize("kind", M.HISTORY_ENCODERS)
+@pytest.mark.parametrize("kind", ivm.TOY_HISTORY_ENCODERS)
 def test_pretraining_learns_geometry_then_freezes(kind):
     demos = make_demos(n_episodes=4)
     torch.manual_seed(0)
-    policy = M.IntentVLAPolicy(tiny("intent", history_encoder=kind))
-    enc = policy.history_encoder
+    policy = ivm.IntentVLAPolicy(tiny("intent", history_encoder=kind))
+    enc = policy.model.history_encoder
     assert not any(p.requires_grad for p in enc.parameters())
-    out = M.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"],
+    out = tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"],
                                      demos["step"], frame_steps=150, window_steps=100, frame_batch=16,
                                      window_batch=16, lr=3e-3)
     # phase 1: the camera token of a single frame tells where the square is (R^2 of x)
@@ -358,15 +359,15 @@ def test_pretraining_learns_geometry_then_freezes(kind):
     assert np.mean(out["window_loss"][-20:]) < 0.5 * np.mean(out["window_loss"][:5])
     assert not any(p.requires_grad for p in enc.parameters())
     assert enc.pretrain_steps.item() == 250
-    joint = M.IntentVLAPolicy(tiny("intent", freeze_history_encoder=False))
-    assert all(p.requires_grad for p in joint.history_encoder.parameters())
+    joint = ivm.IntentVLAPolicy(tiny("intent", freeze_history_encoder=False))
+    assert all(p.requires_grad for p in joint.model.history_encoder.parameters())
     with pytest.raises(ValueError, match="history_images"):  # cached tokens would skip its gradients
-        joint.compute_loss({**M.DemoData(joint, demos).batch(torch.arange(2)),
+        joint.compute_loss({**tt.DemoBatches(joint, [demos], 4).batch(torch.arange(2)),
                             "history_tokens": torch.zeros(2, 4, 5, 32)})
 
 
 def test_memory_bank_merges_the_most_similar_adjacent_pair():
-    bank = M.MemoryBank(3)
+    bank = ivm.MemoryBank(3)
     e = [torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, 1.0]]), torch.tensor([[0.1, 1.0]]), torch.tensor([[-1.0, 0.0]])]
     for t, x in enumerate(e):
         bank.add(x, t)
@@ -374,12 +375,12 @@ def test_memory_bank_merges_the_most_similar_adjacent_pair():
     torch.testing.assert_close(bank.tokens[1], (e[1] + e[2]) / 2)
     tokens, age, empty = bank.read(5, e[0])
     assert age.tolist() == [5, 4, 2] and not empty.any() and tokens.shape == (3, 1, 2)
-    tokens, age, empty = M.MemoryBank(3).read(0, e[0])  # empty bank: padded with o_0
+    tokens, age, empty = ivm.MemoryBank(3).read(0, e[0])  # empty bank: padded with o_0
     assert empty.tolist() == [False, True, True] and torch.equal(tokens[0], e[0])
 
 
 # ----------------------------------------------------------------------------- learning
-@pytest.mark.parametrize("variant", M.VARIANTS)
+@pytest.mark.parametrize("variant", ivm.VARIANTS)
 def test_every_variant_overfits_a_tiny_batch(variant):
     policy, data, _ = build(variant, flow_repeats=4)
     batch = data.batch(torch.tensor([0, 3, 6, 9, 10, 13, 16, 19]))
@@ -390,7 +391,7 @@ def test_every_variant_overfits_a_tiny_batch(variant):
             return np.mean([policy.compute_loss(batch).item() for _ in range(4)])
 
     before = fixed_loss()
-    opt = M.make_optimizer(policy.parameters(), 3e-3)
+    opt = tt.make_optimizer(policy.parameters(), 3e-3)
     torch.manual_seed(0)
     for _ in range(250):
         loss = policy.compute_loss(batch)
@@ -446,7 +447,7 @@ def test_history_ablations_at_evaluation(variant):
         policy.history_ablation = "zero"
     current = obs_of(demos, 6)
     out = {}
-    for mode in M.HISTORY_ABLATIONS:
+    for mode in ivm.HISTORY_ABLATIONS:
         policy.history_ablation = mode
         policy.reset()
         for t in range(6):
@@ -467,11 +468,11 @@ def test_save_load_round_trip_and_corrupt_files(tmp_path):
     policy, data, demos = build("intent")
     policy.save_pretrained(tmp_path / "ckpt")
     assert sorted(os.listdir(tmp_path / "ckpt")) == ["config.json", "model.pt", "normalization.json"]
-    loaded = M.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+    loaded = ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config == policy.config
     assert loaded.normalization_stats() == policy.normalization_stats()
-    assert loaded.history_encoder.pretrain_steps.item() == 4
-    assert not any(p.requires_grad for p in loaded.history_encoder.parameters())
+    assert loaded.model.history_encoder.pretrain_steps.item() == 4
+    assert not any(p.requires_grad for p in loaded.model.history_encoder.parameters())
     batch = data.batch(torch.arange(3))
     torch.manual_seed(5)
     a = policy.generate_chunks(batch, 2)
@@ -482,22 +483,22 @@ def test_save_load_round_trip_and_corrupt_files(tmp_path):
     raw = weights.read_bytes()
     weights.write_bytes(raw[: len(raw) // 2])
     with pytest.raises(ValueError, match=r"model\.pt: not a readable weights file"):
-        M.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
     other, _, _ = build("intent", d_model=48)  # same keys, other shapes
     torch.save(other.state_dict(), weights)
     with pytest.raises(ValueError, match=r"model\.pt: weights do not match .*config\.json"):
-        M.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
     (tmp_path / "ckpt" / "config.json").write_text('{"variant": "intent", "colour": 3}')
     with pytest.raises(ValueError, match=r"config\.json: not a valid config .*colour"):
-        M.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
 
 def test_normalisation_round_trip():
     demos = make_demos()
-    stats = M.IntentVLAPolicy.compute_normalization(demos)
-    policy = M.IntentVLAPolicy(tiny("frame"))
+    stats = ivm.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"])
+    policy = ivm.IntentVLAPolicy(tiny("frame"))
     policy.set_normalization(stats)
     a = torch.as_tensor(demos["actions"])
     n = policy.normalize_actions(a)
@@ -511,16 +512,16 @@ def test_normalisation_round_trip():
 
 def test_context_pretraining_learns_geometry_and_checks_its_input():
     policy, _, demos = build("frame")
-    out = M.pretrain_context_encoder(policy, demos["images"], demos["geometry"], steps=40, batch=8)
+    out = tt.pretrain_context_encoder(policy, demos["images"], demos["geometry"], steps=40, batch=8)
     assert len(out["loss"]) == 40 and np.mean(out["loss"][-5:]) < 0.7 * np.mean(out["loss"][:5])
     with pytest.raises(ValueError, match="geometry: got shape"):
-        M.pretrain_context_encoder(policy, demos["images"], demos["geometry"][:, :4], steps=1)
+        tt.pretrain_context_encoder(policy, demos["images"], demos["geometry"][:, :4], steps=1)
 
 
 def test_context_pretraining_teaches_a_frozen_encoder_and_keeps_it_frozen():
     policy, _, demos = build("frame", freeze_context_encoder=True)
-    before = [p.detach().clone() for p in policy.context_encoder.parameters()]
-    M.pretrain_context_encoder(policy, demos["images"], demos["geometry"], steps=3, batch=4)
-    after = list(policy.context_encoder.parameters())
+    before = [p.detach().clone() for p in policy.model.context_encoder.parameters()]
+    tt.pretrain_context_encoder(policy, demos["images"], demos["geometry"], steps=3, batch=4)
+    after = list(policy.model.context_encoder.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(after, before))
     assert not any(p.requires_grad for p in after)

@@ -26,10 +26,12 @@ NOTEBOOKS = ("01_aliasing.ipynb", "02_train_and_compare.ipynb", "03_mode_switchi
 MAX_BYTES = 2 * 1024 * 1024
 CELL_TIMEOUT_S = 900
 sys.path.insert(0, ROOT)
+sys.path.insert(0, NOTEBOOK_DIR)
 
 import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
 import train_toy as tt  # noqa: E402
+import lesson_helpers as lh  # noqa: E402
 
 
 def execute(path: str, fast: bool = True, timeout: int = CELL_TIMEOUT_S):
@@ -99,9 +101,9 @@ def test_committed_notebook_is_small_and_valid(name):
 def test_notebook_3_prints_the_mode_switch_table():
     with open(os.path.join(NOTEBOOK_DIR, "03_mode_switching.ipynb")) as f:
         source = "".join("".join(c["source"]) for c in json.load(f)["cells"] if c["cell_type"] == "code")
-    assert "print(tt.format_mode_switch_table(" in source
-    assert "opposite_grid_job()" in source and "load_or_train(tt.default_job())" in source
-    header = tt.format_mode_switch_table([]).splitlines()[0]
+    assert "print(lh.format_mode_switch_table(" in source
+    assert "opposite_grid_job()" in source and "load_or_train(lh.default_job())" in source
+    header = lh.format_mode_switch_table([]).splitlines()[0]
     for column in ("task", "M", "theory 1-1/M", "frame-only P_switch", "IntentVLA-mini P_switch"):
         assert column in header
 
@@ -119,17 +121,17 @@ def test_capture_fusion_attention_returns_weights_and_leaves_the_output_unchange
     obs, _ = env.reset(seed=0)
     torch.manual_seed(1)
     plain = policy.sample_chunks(obs, 3)
-    with ivm.capture_fusion_attention(policy) as weights:
+    with lh.capture_fusion_attention(policy) as weights:
         torch.manual_seed(1)
         caught = policy.sample_chunks(obs, 3)
-    assert "forward" not in vars(policy.fusion.attn)  # the patch is gone afterwards
+    assert "forward" not in vars(policy.model.fusion.attn)  # the patch is gone afterwards
     np.testing.assert_allclose(caught, plain, atol=1e-5)
     assert len(weights) == 1
     w = weights[0]
     assert w.shape[:2] == (1, policy.config.n_heads) and w.shape[-1] == 5 * policy.config.history_k
     np.testing.assert_allclose(w.sum(-1).numpy(), 1.0, atol=1e-5)
     with pytest.raises(ValueError, match="intent"):
-        with ivm.capture_fusion_attention(_tiny_policy("frame")):
+        with lh.capture_fusion_attention(_tiny_policy("frame")):
             pass
 
 
@@ -137,8 +139,8 @@ def test_embeddings_have_one_row_per_frame():
     demos = toy_env.collect_demos("MoveBlockOutAndBack", 2, seed=0)
     policy = _tiny_policy()
     rows = np.flatnonzero(demos.ambiguous)[:7]
-    assert ivm.context_embeddings(policy, demos.images[rows]).shape == (7, 32)
-    h = ivm.history_embeddings(policy, demos.images, demos.episode, demos.step, rows=rows)
+    assert lh.context_embeddings(policy, demos.images[rows]).shape == (7, 32)
+    h = lh.history_embeddings(policy, demos.images, demos.episode, demos.step, rows=rows)
     assert h.shape == (7, 32) and torch.isfinite(h).all()
 
 
@@ -146,10 +148,10 @@ def test_nearest_neighbours_exclude_the_own_episode():
     # Two episodes; frame features equal across intents (perfect aliasing) within an episode.
     feats = np.array([[1, 0, 0], [1, 0, 0], [0, 1, 0], [0, 1, 0]], np.float32)
     episode, step, intent = np.array([0, 0, 1, 1]), np.array([0, 9, 0, 9]), np.array([0, 1, 0, 1])
-    cross = tt.nearest_neighbours(feats, episode, step, intent, [0, 1, 2, 3], k=2)
+    cross = lh.nearest_neighbours(feats, episode, step, intent, [0, 1, 2, 3], k=2)
     np.testing.assert_allclose(cross["different"], 0.5)  # the other episode's two frames
     np.testing.assert_allclose(cross["chance"], 0.5)
-    intra = tt.nearest_neighbours(feats, episode, step, intent, [0, 1, 2, 3], k=1,
+    intra = lh.nearest_neighbours(feats, episode, step, intent, [0, 1, 2, 3], k=1,
                                   protocol="intra", min_gap=5)
     np.testing.assert_allclose(intra["different"], 1.0)  # the twin of the other intent
     np.testing.assert_allclose(intra["d_diff"], 0.0, atol=1e-6)
@@ -161,46 +163,46 @@ def test_p_switch_pairs_stay_inside_one_window():
             "ambiguous": np.array([0, 1, 1, 1, 0, 1, 1], bool), "intent": np.array([0, 0, 0, 0, 1, 1, 1]),
             "num_intents": np.array([1, 2, 2, 2, 1, 2, 2]),
             "chunk_intents": {"p": np.array([[-2, -2], [0, 1], [0, 0], [1, 1], [-2, -2], [1, 1], [1, 1]])}}
-    assert tt.window_segments(fake) == [(1, 3), (5, 6)]
-    np.testing.assert_allclose(tt.intent_probabilities(fake, "p")[1], [0.5, 0.5])
-    np.testing.assert_allclose(tt.p_switch_pairs(fake, "p", 1), [0.5, 1.0, 0.0])  # never 3 -> 5
-    np.testing.assert_allclose(tt.p_switch_pairs(fake, "p", 2), [0.5])
-    row, = tt.mode_switch_rows([fake], {"frame-only": "p", "IntentVLA-mini": "p"}, r=1)
+    assert lh.window_segments(fake) == [(1, 3), (5, 6)]
+    np.testing.assert_allclose(lh.intent_probabilities(fake, "p")[1], [0.5, 0.5])
+    np.testing.assert_allclose(lh.p_switch_pairs(fake, "p", 1), [0.5, 1.0, 0.0])  # never 3 -> 5
+    np.testing.assert_allclose(lh.p_switch_pairs(fake, "p", 2), [0.5])
+    row, = lh.mode_switch_rows([fake], {"frame-only": "p", "IntentVLA-mini": "p"}, r=1)
     assert (row["M"], row["theory"], row["pairs"]) == (2, 0.5, {"frame-only": 3, "IntentVLA-mini": 3})
-    assert tt.count_intents([1, -1, 1]) == {-1: 1, 1: 2}
+    assert lh.count_intents([1, -1, 1]) == {-1: 1, 1: 2}
 
 
 def test_planned_path_and_aliased_frames():
-    path = toy_env.planned_path((0.0, 0.0), np.array([[1.0, 0.0, 1.0]] * 3 + [[0.0, 0.0, 1.0]]))
+    path = lh.planned_path((0.0, 0.0), np.array([[1.0, 0.0, 1.0]] * 3 + [[0.0, 0.0, 1.0]]))
     np.testing.assert_allclose(path[:, 1], 0.0)
     np.testing.assert_allclose(path[:, 0], [0, 0.07, 0.14, 0.21, 0.14])
     for task in ("MoveBlockOutAndBack", "MoveBlockToOtherGrid"):
-        pair = toy_env.aliased_frames(task, seed=3)
+        pair = lh.aliased_frames(task, seed=3)
         assert len(set(pair["intents"])) == 2 and pair["max_abs_diff"] <= 1
-    centre = toy_env.aliased_frames("MoveBlockToOppositeGrid", seed=3, centre=True)
+    centre = lh.aliased_frames("MoveBlockToOppositeGrid", seed=3, centre=True)
     assert sorted(centre["intents"]) == [0, 1, 2, 3] and centre["max_abs_diff"] <= 1
 
 
 def test_fast_configs_and_the_stored_run_check(tmp_path, monkeypatch):
-    monkeypatch.delenv(tt.FAST_ENV_VAR, raising=False)
-    assert tt.default_job() == tt.TrainConfig()  # full mode: exactly the README's default job
-    monkeypatch.setenv(tt.FAST_ENV_VAR, "1")
-    fast = tt.default_job()
-    assert tt.fast_mode() and fast.out == "runs/fast_default" and fast.threads == 1
-    assert tt.opposite_grid_job().task_ids() == [tt.OPPOSITE_GRID_TASK]
+    monkeypatch.delenv(lh.FAST_ENV_VAR, raising=False)
+    assert lh.default_job() == tt.TrainConfig()  # full mode: exactly the README's default job
+    monkeypatch.setenv(lh.FAST_ENV_VAR, "1")
+    fast = lh.default_job()
+    assert lh.fast_mode() and fast.out == "runs/fast_default" and fast.threads == 1
+    assert lh.opposite_grid_job().task_ids() == [lh.OPPOSITE_GRID_TASK]
     cfg = tt.TrainConfig(out=str(tmp_path), n_demos=10, eval_episodes=1)
-    assert "missing" in tt.stored_run_mismatch(cfg)
+    assert "missing" in lh.stored_run_mismatch(cfg)
     records = [{"policy": v, "task": t, "code_version": tt.code_version(),
                 "config": {"train": {**tt.training_fields(cfg), "eval_episodes": 1, "model_samples": 16,
                                      "history_ablation": "none"},
-                           "model": tt.model_config(v, cfg).to_dict()}}
+                           "model": cfg.model_config(v).to_dict()}}
                for v in cfg.variants() for t in cfg.task_ids()]
     (tmp_path / "results.json").write_text(json.dumps(records))
-    assert "missing" in tt.stored_run_mismatch(cfg)  # no policy folders yet
+    assert "missing" in lh.stored_run_mismatch(cfg)  # no policy folders yet
     for v in cfg.variants():
         _tiny_policy(v).save_pretrained(tmp_path / v)
-    assert tt.stored_run_mismatch(cfg) == ""
-    assert "n_demos" in tt.stored_run_mismatch(tt.TrainConfig(out=str(tmp_path), n_demos=11, eval_episodes=1))
+    assert lh.stored_run_mismatch(cfg) == ""
+    assert "n_demos" in lh.stored_run_mismatch(tt.TrainConfig(out=str(tmp_path), n_demos=11, eval_episodes=1))
     for key, value, why in (("code_version", "0" * 16, "other task or model code"),
                             ("model", {"geometry_dim": 12}, "another model config")):
         changed = [dict(r) for r in records]
@@ -209,7 +211,7 @@ def test_fast_configs_and_the_stored_run_check(tmp_path, monkeypatch):
         else:
             changed[0][key] = value
         (tmp_path / "results.json").write_text(json.dumps(changed))
-        assert why in tt.stored_run_mismatch(cfg)
+        assert why in lh.stored_run_mismatch(cfg)
 
 
 # ----------------------------------------------------------------------------- command line

@@ -30,12 +30,12 @@ def tiny(tmp_path, **kw):
 @pytest.fixture(autouse=True)
 def _small_pretraining(monkeypatch):
     """The geometry pretraining takes ~30 s at full length; a few steps prove the plumbing."""
-    real = tt.ivm.pretrain_history_encoder
+    real = tt.pretrain_history_encoder
 
     def short(*args, **kwargs):
         return real(*args, **{**kwargs, "frame_steps": 5, "window_steps": 5})
 
-    monkeypatch.setattr(tt.ivm, "pretrain_history_encoder", short)
+    monkeypatch.setattr(tt, "pretrain_history_encoder", short)
 
 
 def test_tiny_run_writes_a_valid_results_file(tmp_path, monkeypatch):
@@ -64,7 +64,7 @@ def test_tiny_run_writes_a_valid_results_file(tmp_path, monkeypatch):
 def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     torch.set_num_threads(1)
-    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], tiny(tmp_path), 48)
+    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], tiny(tmp_path))
     straight = tiny(tmp_path, out=str(tmp_path / "a"), steps=8)
     p1, log1 = tt.train_policy("intent", straight, demos)
     broken = tiny(tmp_path, out=str(tmp_path / "b"), steps=8)
@@ -118,26 +118,27 @@ def test_task_selection():
 def test_measuring_model_samples_does_not_change_the_rollout(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = tiny(tmp_path, steps=2)
-    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], cfg, 48)
+    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], cfg)
     policy, _ = tt.train_policy("frame", cfg, demos)
     policy.eval()
     seed = tt.toy_env.episode_seeds(0, 1, "eval")[0]
     runs = []
     for n in (0, 4):
         torch.manual_seed(seed)
-        runs.append(tt.run_episode(policy, "MoveBlockToOtherGrid", seed, model_samples=n))
+        runs.append(tt.evaluation.run_episode(policy, "MoveBlockToOtherGrid", seed, model_samples=n))
     assert runs[0]["steps"] == runs[1]["steps"] and runs[0]["icc"] == runs[1]["icc"]
     assert runs[0]["switches"] == runs[1]["switches"]
 
 
 def test_resume_refuses_other_settings_and_r_must_be_below_h(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], tiny(tmp_path), 48)
+    demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], tiny(tmp_path))
     tt.train_policy("frame", tiny(tmp_path, steps=3), demos)
     with pytest.raises(ValueError, match=r"--resume with other training settings.*'lr'"):
         tt.train_policy("frame", tiny(tmp_path, steps=3, lr=0.5, resume=True), demos)
-    with pytest.raises(ValueError, match="replan=8; accepted: 1 <= replan < chunk_size = 8"):
-        tiny(tmp_path, replan=8).validate()
+    with pytest.raises(ValueError, match="n_action_steps=8; accepted: 1 <= r < chunk_size = 8"):
+        cfg = tiny(tmp_path)
+        dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_action_steps=8)).validate()
 
 
 def test_torchrun_two_processes_give_the_one_process_loss_curve(tmp_path):
@@ -168,9 +169,9 @@ def test_ctrl_c_stops_at_a_step_boundary_and_the_checkpoint_resumes(tmp_path, mo
     monkeypatch.chdir(tmp_path)
     torch.set_num_threads(1)
     cfg = tiny(tmp_path, policies="frame", steps=6)
-    demos = tt.load_demos(cfg.task_ids(), cfg, 48)
+    demos = tt.load_demos(cfg.task_ids(), cfg)
     full, _ = tt.train_policy("frame", dataclasses.replace(cfg, out=str(tmp_path / "full")), demos)
-    real, calls = tt.MultiTaskBatches.sample, []
+    real, calls = tt.DemoBatches.sample, []
 
     def sample_then_ctrl_c(self, gen):
         calls.append(1)
@@ -178,12 +179,12 @@ def test_ctrl_c_stops_at_a_step_boundary_and_the_checkpoint_resumes(tmp_path, mo
             signal.raise_signal(signal.SIGINT)  # as if the user pressed Ctrl-C right now
         return real(self, gen)
 
-    monkeypatch.setattr(tt.MultiTaskBatches, "sample", sample_then_ctrl_c)
+    monkeypatch.setattr(tt.DemoBatches, "sample", sample_then_ctrl_c)
     with pytest.raises(KeyboardInterrupt):
         tt.train_policy("frame", cfg, demos)
     assert tt.load_checkpoint(os.path.join(cfg.out, "frame", "checkpoint.pt"))["step"] == 3
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
-    monkeypatch.setattr(tt.MultiTaskBatches, "sample", real)
+    monkeypatch.setattr(tt.DemoBatches, "sample", real)
     resumed, _ = tt.train_policy("frame", dataclasses.replace(cfg, resume=True), demos)
     for k, v in full.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v, msg=k)

@@ -1,0 +1,290 @@
+"""Closed-loop evaluation and the consistency metrics of the paper's appendix.
+
+What lives here
+    * The metrics: ``icc_l2`` (Eq. icc_l2), ``p_switch`` (P_switch = 1 - sum_z p_t(z) p_{t+r}(z)),
+      ``p_switch_theory`` (1 - 1/M), ``intent_distribution``, ``switch_rate``, ``wilson_interval``.
+    * ``run_episode``: one closed-loop episode that records, at every decision inside an
+      ambiguity window, ICC-L2 and both P_switch estimates (rollout and model).
+    * ``evaluate``: success with a Wilson interval and those metrics over held-out seeds.
+    * The result figures and table of a run: ``plot_results``, ``plot_rollouts``, ``format_table``.
+
+What does not live here: training (train_toy.py), the model (intentvla_mini.py), the tasks
+(toy_env.py), the notebooks' analyses (notebooks/lesson_helpers.py).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Iterable
+
+import numpy as np
+import torch
+
+import intentvla_mini as ivm
+import toy_env
+from run_utils import ProgressBar
+
+# Functions that only present numbers (left out of the code version, see train_toy.code_version).
+PRESENTATION = ("plot_results", "plot_rollouts", "format_table")
+
+
+# ----------------------------------------------------------------------------- metrics
+def icc_l2(chunk_t: np.ndarray, chunk_next: np.ndarray, r: int) -> float:
+    """Inter-chunk consistency error of two chunks planned r steps apart (paper Eq. icc_l2):
+
+        ICC_t = 1 / (H - r) * sum_{j=r}^{H-1} || a_{t+j}^{(t)} - a_{t+j}^{(t+r)} ||_2^2
+
+    ``chunk_t[j]`` is the action for time t + j planned at t, and ``chunk_next[j - r]`` the
+    action for the same time planned at t + r. Lower is more consistent."""
+    chunk_t = np.asarray(chunk_t, dtype=np.float64)
+    chunk_next = np.asarray(chunk_next, dtype=np.float64)
+    if chunk_t.shape != chunk_next.shape or chunk_t.ndim != 2:
+        raise ValueError(f"chunks have shapes {chunk_t.shape} and {chunk_next.shape}; "
+                         "accepted: two arrays of the same shape (H, d_a)")
+    h = chunk_t.shape[0]
+    if not 1 <= r < h:
+        raise ValueError(f"r={r}; accepted: 1 <= r < H = {h}")
+    diff = chunk_t[r:] - chunk_next[: h - r]
+    return float((diff ** 2).sum(axis=1).mean())
+
+
+def p_switch(p_t: Iterable[float], p_next: Iterable[float]) -> float:
+    """Probability that two independently sampled chunks head for different intents
+    (appendix, mode switching):  P_switch(t, r) = 1 - sum_z p_t(z) p_{t+r}(z)."""
+    p_t = np.asarray(p_t, dtype=np.float64)
+    p_next = np.asarray(p_next, dtype=np.float64)
+    return float(1.0 - (p_t * p_next).sum())
+
+
+def p_switch_theory(m: int) -> float:
+    """P_switch when p_t = p_{t+r} is uniform over M plausible intents: 1 - 1/M."""
+    return 1.0 - 1.0 / m
+
+
+def intent_distribution(chunk_intents: Iterable[int], num_intents: int) -> np.ndarray:
+    """Empirical p(z) over ``num_intents`` ids from the intents of sampled chunks.
+
+    Chunks that head nowhere (``chunk_intent`` -1) are left out; all NaN if none is left."""
+    ids = np.asarray(list(chunk_intents), dtype=np.int64)
+    ids = ids[ids >= 0]
+    if ids.size == 0:
+        return np.full(num_intents, np.nan)
+    return np.bincount(ids, minlength=num_intents)[:num_intents] / ids.size
+
+
+def switch_rate(pairs: Iterable[tuple[int, int]]) -> float:
+    """Fraction of consecutive decisions (intent at t, intent at t + r) whose chunks head for
+    different intents; pairs with an undecided chunk (-1) are skipped. NaN if none is left."""
+    kept = [(a, b) for a, b in pairs if a >= 0 and b >= 0]
+    if not kept:
+        return float("nan")
+    return float(np.mean([a != b for a, b in kept]))
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for z = 1.96)."""
+    if n <= 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+# ----------------------------------------------------------------------------- closed loop
+def policy_obs(obs: dict, info: dict, instruction: str) -> dict:
+    """The env observation plus what the policy API reads besides it: the task's instruction
+    and (for the oracle variant only) the true intent."""
+    return {**obs, "instruction": instruction, "intent": info["intent"]}
+
+
+@torch.no_grad()
+def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samples: int = 0,
+                frames: bool = False) -> dict:
+    """One closed-loop episode. At every decision (a new chunk) it records the chunk and,
+    inside ambiguity windows, the pieces of ICC-L2 and of both P_switch estimates:
+
+    * rollout: at decision t + r, is the rest of the chunk planned at t heading for another
+      intent than the new chunk? (both judged by ``chunk_intent`` from the state at t + r, so
+      a planned, committed change of leg is not a switch);
+    * model: ``model_samples`` chunks drawn at t (their rest judged at t + r) and at t + r
+      give p_t(z) and p_{t+r}(z), and P_switch = 1 - sum_z p_t(z) p_{t+r}(z)."""
+    env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None, render_size=96)
+    spec = toy_env.TASKS[toy_env.resolve_task(task_id)]
+    obs, info = env.reset(seed=seed)
+    u = env.unwrapped
+    policy.reset()
+    r = policy.config.n_action_steps
+    prev = None  # (chunk, samples) of the previous decision, if it was in a window
+    icc, switches, p_model, theory, pictures = [], [], [], [], []
+    t = 0
+    while True:
+        pobs = policy_obs(obs, info, spec.instruction)
+        decision = policy.queue_empty()
+        samples = None
+        if decision and info["ambiguous"] and model_samples:
+            # On a forked RNG, so that measuring does not change the episode being measured.
+            with torch.random.fork_rng():
+                torch.manual_seed(seed * 1000 + t)
+                samples = policy.sample_chunks(pobs, model_samples)
+        action = policy.select_action(pobs)
+        if frames:
+            pictures.append((env.render(), bool(info["ambiguous"]), t))
+        if decision:
+            chunk = policy.last_chunk
+            if info["ambiguous"] and prev is not None and prev[2] == t - r:
+                old_chunk, old_samples, _ = prev
+                icc.append(icc_l2(old_chunk, chunk, r))
+                switches.append((u.chunk_intent(old_chunk[r:]), u.chunk_intent(chunk)))
+                m = info["num_intents"]
+                theory.append(p_switch_theory(m))
+                if samples is not None and old_samples is not None:
+                    n_z = spec.num_intents
+                    p_old = intent_distribution([u.chunk_intent(c[r:]) for c in old_samples], n_z)
+                    p_new = intent_distribution([u.chunk_intent(c) for c in samples], n_z)
+                    if not (np.isnan(p_old).any() or np.isnan(p_new).any()):
+                        p_model.append(p_switch(p_old, p_new))
+            prev = (chunk, samples, t) if info["ambiguous"] else None
+        obs, _, terminated, truncated, info = env.step(action)
+        t += 1
+        if terminated or truncated:
+            break
+    env.close()
+    return {"success": bool(info["is_success"]), "steps": t, "icc": icc, "switches": switches,
+            "p_model": p_model, "theory": theory, "frames": pictures}
+
+
+def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: int,
+             model_samples: int = 16, history_ablation: str = "none") -> dict:
+    """Closed-loop evaluation on ``n_episodes`` held-out seeds (``toy_env.episode_seeds(seed,
+    n, "eval")``, disjoint from the demos'), with the history damaged by ``history_ablation``."""
+    policy.eval()
+    policy.history_ablation = history_ablation
+    t0 = time.time()
+    seeds = toy_env.episode_seeds(seed, n_episodes, split="eval")
+    eps = []
+    bar = ProgressBar(max(1, len(seeds)), f"  eval {toy_env.TASKS[task_id].name}")
+    for i, s in enumerate(seeds):
+        torch.manual_seed(s)
+        eps.append(run_episode(policy, task_id, s, model_samples))
+        bar.update(i + 1, success=float(np.mean([e["success"] for e in eps])))
+    policy.history_ablation = "none"
+    wins = sum(e["success"] for e in eps)
+    icc = np.array([x for e in eps for x in e["icc"]])
+    pm = [x for e in eps for x in e["p_model"]]
+    th = [x for e in eps for x in e["theory"]]
+
+    def stat(values, fn):
+        return float(fn(values)) if len(values) else float("nan")
+
+    return {
+        "task": task_id, "n_episodes": len(eps),
+        "success_rate": wins / max(1, len(eps)), "success_ci": list(wilson_interval(wins, len(eps))),
+        "icc_l2_mean": stat(icc, np.mean), "icc_l2_p90": stat(icc, lambda v: np.percentile(v, 90)),
+        "icc_l2_std": stat(icc, np.std), "n_icc_pairs": int(len(icc)),
+        "p_switch_rollout": switch_rate([p for e in eps for p in e["switches"]]),
+        "p_switch_model": stat(pm, np.mean), "p_switch_theory": stat(th, np.mean),
+        "mean_steps": float(np.mean([e["steps"] for e in eps])) if eps else float("nan"),
+        "eval_seconds": time.time() - t0,
+    }
+
+
+# ----------------------------------------------------------------------------- figures
+def plot_results(records: list[dict], logs: dict[str, dict], out: str,
+                 suffix: str = "") -> list[str]:
+    """Success bars with 95% intervals, and held-out loss curves. Returns the files written."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    tasks = list(dict.fromkeys(r["task"] for r in records))
+    policies = list(dict.fromkeys(r["policy"] for r in records))
+    fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(tasks), 3))
+    width = 0.8 / len(policies)
+    for j, pol in enumerate(policies):
+        rows = [next(r for r in records if r["task"] == t and r["policy"] == pol) for t in tasks]
+        x = np.arange(len(tasks)) + (j - (len(policies) - 1) / 2) * width
+        y = [r["success_rate"] for r in rows]
+        err = [[r["success_rate"] - r["success_ci"][0] for r in rows],
+               [r["success_ci"][1] - r["success_rate"] for r in rows]]
+        ax.bar(x, y, width, yerr=err, capsize=3, label=pol)
+    ax.set_xticks(np.arange(len(tasks)), [toy_env.TASKS[t].name for t in tasks], fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("closed-loop success")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = os.path.join(out, f"success{suffix}.png")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    written.append(path)
+    if logs:
+        fig, ax = plt.subplots(figsize=(4.5, 3))
+        for pol, log in logs.items():
+            if log["step"]:
+                ax.plot(log["step"], log["held_out_loss"], marker="o", ms=3, label=pol)
+        ax.set_xlabel("training step")
+        ax.set_ylabel("held-out flow loss")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = os.path.join(out, "held_out_loss.png")
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
+                  model_samples: int = 0, history_ablation: str = "none", suffix: str = "",
+                  every: int = 4, max_frames: int = 14) -> str:
+    """One episode of each policy from the same seed (the episode ``evaluate`` counts for
+    that seed), side by side; frames inside an ambiguity window have red borders."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for name, policy in policies.items():
+        policy.history_ablation = history_ablation
+        torch.manual_seed(seed)
+        ep = run_episode(policy, task_id, seed, model_samples, frames=True)
+        policy.history_ablation = "none"
+        rows.append((name, ep))
+    ncols = min(max_frames, max(len(range(0, len(ep["frames"]), every)) for _, ep in rows))
+    fig, axes = plt.subplots(len(rows), ncols, figsize=(1.1 * ncols, 1.35 * len(rows)),
+                             squeeze=False)
+    for i, (name, ep) in enumerate(rows):
+        picks = list(range(0, len(ep["frames"]), every))[:ncols]
+        for j in range(ncols):
+            ax = axes[i][j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j >= len(picks):
+                ax.axis("off")
+                continue
+            img, amb, t = ep["frames"][picks[j]]
+            toy_env.draw_strip_cell(ax, img, amb, f"t={t}")
+        axes[i][0].set_ylabel(f"{name}\n{'success' if ep['success'] else 'failure'}", fontsize=7)
+    fig.suptitle(f"{toy_env.TASKS[task_id].name}, seed {seed}: every {every}th step "
+                 "(red: ambiguity window)", fontsize=7)
+    fig.tight_layout()
+    path = os.path.join(out, f"rollouts_{toy_env.TASKS[task_id].name}{suffix}.png")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- main
+def format_table(records: list[dict]) -> str:
+    head = (f"{'task':<26}{'policy':<9}{'success':>8}{'95% CI':>14}{'ICC mean':>10}{'ICC p90':>9}"
+            f"{'Psw roll':>9}{'Psw model':>10}{'1-1/M':>7}")
+    lines = [head, "-" * len(head)]
+    for r in records:
+        ci = f"[{r['success_ci'][0]:.2f},{r['success_ci'][1]:.2f}]"
+        lines.append(f"{toy_env.TASKS[r['task']].name:<26}{r['policy']:<9}"
+                     f"{r['success_rate']:>8.2f}{ci:>14}{r['icc_l2_mean']:>10.3f}"
+                     f"{r['icc_l2_p90']:>9.3f}{r['p_switch_rollout']:>9.2f}"
+                     f"{r['p_switch_model']:>10.2f}{r['p_switch_theory']:>7.2f}")
+    return "\n".join(lines)
