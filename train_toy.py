@@ -650,7 +650,9 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     Under torchrun every rank builds the same policy, draws the same global batch and one draw
     of flow noise, and trains on its strided share; DDP averages the gradients, so a step is one
     step on the global batch; rank 0 alone writes and logs. ``interrupt_at`` simulates a Ctrl-C
-    at that step (for the resume test)."""
+    at that step (for the resume test). Kept as one sequence (set-up, then the step loop) so
+    that an optimiser step reads top to bottom; the plumbing around it lives in ``Checkpoint``,
+    ``CtrlC``, ``agree_across_ranks`` and ``check_ranks_agree``."""
     run_dir = os.path.join(cfg.out, variant)
     rank, world = distributed()
     seed_everything(cfg.seed)
