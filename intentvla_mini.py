@@ -73,7 +73,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from run_utils import atomic_write, read_json
+from run_utils import atomic_write, check_zip, read_json
 
 Tensor = torch.Tensor
 
@@ -93,6 +93,7 @@ TOY_INSTRUCTIONS = (
     "move the block to the opposite grid",
 )
 CONFIG_FILE, NORM_FILE, WEIGHTS_FILE = "config.json", "normalization.json", "model.pt"
+PROPRIO_BOUND = 1e3  # |proprio| beyond this (env units) is a units mistake, not a state
 
 
 def bad_value(name: str, value, accepted) -> ValueError:
@@ -1176,8 +1177,8 @@ class IntentVLA(nn.Module):
 # ============================================================================ the policy
 def prepare_images(images, image_size: int, name: str = "images", lead_dims: int = 1) -> Tensor:
     """Check and convert frames: uint8 (..., S, S, 3) -> float (..., 3, S, S) in [0, 1]; float
-    (..., 3, S, S) passes through, checked (finite). ``lead_dims`` leading dims, e.g. 1 for
-    (N, ...), 2 for (B, K, ...). Anything else raises ValueError naming what was given."""
+    (..., 3, S, S) passes through, checked (finite, in [0, 1]). ``lead_dims`` leading dims, e.g.
+    1 for (N, ...), 2 for (B, K, ...). Anything else raises ValueError naming what was given."""
     S = image_size
     x = images if isinstance(images, Tensor) else torch.as_tensor(np.asarray(images))
     shape = tuple(x.shape)
@@ -1193,17 +1194,23 @@ def prepare_images(images, image_size: int, name: str = "images", lead_dims: int
             raise ValueError(f"{name}: got float shape {shape}; accepted: {accepted}")
         if not bool(torch.isfinite(x).all()):
             raise ValueError(f"{name}: contains NaN or inf; accepted: finite values in [0, 1]")
+        if x.numel() and (float(x.min()) < 0.0 or float(x.max()) > 1.0):
+            raise ValueError(f"{name}: float values in [{float(x.min()):.4g}, {float(x.max()):.4g}]; accepted: "
+                             "[0, 1] (for 0..255 values divide by 255, or pass the uint8 frame as it is)")
         return x.float()
     raise ValueError(f"{name}: got dtype {x.dtype}; accepted: {accepted}")
 
 
-def check_finite(x, name: str, shape: tuple) -> Tensor:
-    """x as a float32 tensor of exactly ``shape`` with no NaN/inf, else ValueError."""
+def check_finite(x, name: str, shape: tuple, bound: float | None = None) -> Tensor:
+    """x as a float32 tensor of exactly ``shape`` with no NaN/inf (and |x| <= bound), else ValueError."""
     t = torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x, dtype=torch.float32)
     if tuple(t.shape) != tuple(shape):
         raise ValueError(f"{name}: got shape {tuple(t.shape)}; accepted: {tuple(shape)}")
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: contains NaN or inf; accepted: finite values")
+    if bound is not None and t.numel() and float(t.abs().max()) > bound:
+        raise ValueError(f"{name}: values up to {float(t.abs().max()):.4g}; accepted: finite values within "
+                         f"+-{bound:g} (env units: check the units)")
     return t
 
 
@@ -1334,8 +1341,8 @@ class IntentVLAPolicy(nn.Module):
         """``prepare_images`` on the policy's device. Call once on a dataset, not per batch."""
         return prepare_images(images, self.config.image_size, name, lead_dims).to(self.device)
 
-    def _vector(self, x, name: str, shape: tuple) -> Tensor:
-        return check_finite(x, name, shape).to(self.device)
+    def _vector(self, x, name: str, shape: tuple, bound: float | None = None) -> Tensor:
+        return check_finite(x, name, shape, bound).to(self.device)
 
     def _ids(self, x, name: str, shape: tuple, high: int | None = None) -> Tensor:
         """x as a long tensor of ``shape`` (None: any size) with ids in [0, high), else ValueError."""
@@ -1354,7 +1361,8 @@ class IntentVLAPolicy(nn.Module):
         cfg = self.config
         image = self.prepare_images(batch["image"], "image")
         b = len(image)
-        out = {"image": image, "proprio": self.normalize_proprio(self._vector(batch["proprio"], "proprio", (b, cfg.proprio_dim)))}
+        proprio = self._vector(batch["proprio"], "proprio", (b, cfg.proprio_dim), PROPRIO_BOUND)
+        out = {"image": image, "proprio": self.normalize_proprio(proprio)}
         if "instruction_ids" in batch:
             out["instruction_ids"] = self._ids(batch["instruction_ids"], "instruction_ids", (b, None), self.vocab_size())
         else:
@@ -1476,9 +1484,12 @@ class IntentVLAPolicy(nn.Module):
             raise ValueError(f"obs: got {type(obs).__name__} with keys "
                              f"{sorted(obs) if isinstance(obs, dict) else '-'}; accepted: a dict with 'image' and 'proprio'")
         image = obs["image"] if isinstance(obs["image"], Tensor) else np.asarray(obs["image"])
+        instruction = obs.get("instruction", self.instruction)
+        if not isinstance(instruction, str):
+            raise bad_value("obs['instruction']", instruction, f"a string (or no key: {self.instruction!r})")
         frame = {"image": self.prepare_images(image[None], "obs['image']")[0],
-                 "proprio": self._vector(obs["proprio"], "obs['proprio']", (self.config.proprio_dim,)),
-                 "instruction": obs.get("instruction", self.instruction), "intent": obs.get("intent")}
+                 "proprio": self._vector(obs["proprio"], "obs['proprio']", (self.config.proprio_dim,), PROPRIO_BOUND),
+                 "instruction": instruction, "intent": obs.get("intent")}
         if self.config.variant == "oracle" and frame["intent"] is None:
             raise ValueError("the oracle variant needs obs['intent'] (the true intent id)")
         enc = self.model.history_encoder
@@ -1574,6 +1585,7 @@ class IntentVLAPolicy(nn.Module):
             policy.set_normalization(read_json(paths[NORM_FILE]))
         except ValueError as err:
             raise ValueError(f"{paths[NORM_FILE]}: {err}") from err
+        check_zip(paths[WEIGHTS_FILE])
         try:
             state = torch.load(paths[WEIGHTS_FILE], map_location="cpu", weights_only=True)
         except Exception as err:  # truncated zip, foreign pickle, ...: all mean "not our weights"
@@ -1581,6 +1593,10 @@ class IntentVLAPolicy(nn.Module):
                              f"({type(err).__name__}: {err})") from err
         if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
             raise ValueError(f"{paths[WEIGHTS_FILE]}: not a state dict of tensors")
+        broken = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+        if broken:
+            raise ValueError(f"{paths[WEIGHTS_FILE]}: weights hold NaN or inf ({', '.join(broken[:3])}); "
+                             "accepted: finite weights (a diverged training saved them: retrain)")
         try:
             policy.load_state_dict(state, strict=True)
         except RuntimeError as err:

@@ -1,8 +1,10 @@
 """Plumbing shared by the project's modules, kept apart from the algorithm.
 
-What lives here: ``atomic_write`` (a crash or Ctrl-C never leaves a half-written file),
-``write_json`` / ``read_json`` (NaN written as null, a broken file named in the error),
-``seed_everything``, ``ProgressBar``, and ``code_hash`` (which code made a number).
+What lives here: ``atomic_write`` (a crash or Ctrl-C never leaves a half-written file; the
+file gets the user's umask), ``write_json`` / ``read_json`` (NaN written as null, a broken file
+named in the error), ``check_zip`` (a damaged checkpoint is refused), ``check_writable`` and
+``RunLock`` (one run per folder, checked before any work), ``seed_everything``,
+``ProgressBar``, and ``code_hash`` (which code made a number).
 What does not: what goes into the files (checkpoints: ``train_toy.py``; weights and configs:
 ``IntentVLAPolicy.save_pretrained``; results: ``train_toy.run``). This module imports no
 other module of the project.
@@ -10,6 +12,7 @@ other module of the project.
 from __future__ import annotations
 
 import ast
+import contextlib
 import hashlib
 import json
 import math
@@ -18,6 +21,8 @@ import random
 import sys
 import tempfile
 import time
+import warnings
+import zipfile
 from typing import Callable, Iterable
 
 import numpy as np
@@ -30,11 +35,118 @@ def atomic_write(path: str, write: Callable) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a shared run must stay readable
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def check_zip(path: str) -> None:
+    """Refuse a damaged zip archive (torch checkpoints are zips): every member's stored CRC-32
+    must match its bytes, which torch.load itself never checks."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as err:
+        raise ValueError(f"{path}: damaged: not a readable zip archive ({err})") from None
+    if bad is not None:
+        raise ValueError(f"{path}: damaged: the stored checksum (CRC-32) of {bad} does not match its "
+                         "bytes; accepted: an intact file (copy it again, or retrain)")
+
+
+def _probe_write(path: str, write: Callable) -> None:
+    atomic_write(path, write)
+
+
+def check_writable(folder: str, create: bool = True) -> None:
+    """Refuse, before any work starts, a folder a run could not write its results into."""
+    try:
+        if create:
+            os.makedirs(folder, exist_ok=True)
+        probe = os.path.join(folder, ".write-test")
+        _probe_write(probe, lambda f: f.write(b"ok"))
+        os.remove(probe)
+    except OSError as err:
+        raise ValueError(f"{folder}: cannot write there ({err.strerror or err}); accepted: a folder "
+                         "this user can write (choose another --out)") from None
+
+
+LOCK_FILE = ".lock"
+_HELD_LOCKS: set[str] = set()  # lock files this process holds
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+class RunLock:
+    """A run folder is owned by one run at a time: ``<folder>/.lock`` holds the owner's pid
+    while the run lasts and is removed when it ends. A second run into the folder is refused;
+    the lock of a run that was killed (its process is gone) is taken over with a warning.
+
+        with RunLock("runs/default"):
+            ...   # train, evaluate, write results
+    """
+
+    def __init__(self, folder: str):
+        self.folder, self.path = folder, os.path.abspath(os.path.join(folder, LOCK_FILE))
+
+    def _owner(self) -> int | None:
+        try:
+            with open(self.path) as f:
+                return int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def acquire(self) -> "RunLock":
+        os.makedirs(self.folder, exist_ok=True)
+        for _ in range(3):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+            except FileExistsError:
+                owner = self._owner()
+                ours = owner == os.getpid() and self.path in _HELD_LOCKS
+                if owner is not None and (ours or (owner != os.getpid() and _alive(owner))):
+                    raise ValueError(f"{self.folder} is in use by process {owner} (its lock: {self.path}); "
+                                     "accepted: wait for that run to end, or another --out") from None
+                warnings.warn(f"{self.path}: taking over the stale lock of process {owner}, which no "
+                              "longer runs (a killed run)")
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(self.path)
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{os.getpid()}\n")
+            _HELD_LOCKS.add(self.path)
+            return self
+        raise ValueError(f"{self.path}: could not take the lock; accepted: a folder no other run is using")
+
+    def release(self) -> None:
+        if self.path in _HELD_LOCKS:
+            _HELD_LOCKS.discard(self.path)
+            if self._owner() == os.getpid():
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(self.path)
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> bool:
+        self.release()
+        return False
 
 
 def nan_to_null(obj):

@@ -41,6 +41,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
+import warnings
+import zipfile
+import zlib
 from typing import Any
 
 import gymnasium as gym
@@ -48,7 +52,7 @@ import numpy as np
 import pymunk
 from gymnasium import spaces
 
-from run_utils import code_hash
+from run_utils import atomic_write, code_hash
 
 # ----------------------------------------------------------------------------- constants
 CONTROL_DT = 0.1  # seconds per control step (10 Hz, as gym-pusht)
@@ -272,10 +276,10 @@ class AliasedTableEnv(gym.Env):
             if self.task.family != "crossing_path":
                 raise ValueError(f"options['start_place'] on {self.spec_name}; accepted only by "
                                  "crossing-path tasks (back-and-forth ones always start on A)")
-            k = int(options["start_place"])
-            if not 0 <= k < len(self.places):
-                raise ValueError(f"start_place={k}; accepted: 0..{len(self.places) - 1}")
-            start = k
+            k = options["start_place"]
+            if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(self.places):
+                raise ValueError(f"start_place={k!r}; accepted: an integer 0..{len(self.places) - 1}")
+            start = int(k)
         self.start_place = start
         agent_xy = rng.uniform(-AGENT_LIMIT, AGENT_LIMIT, size=2)
         self._build_space(agent_xy, self.places[start])
@@ -463,6 +467,8 @@ class AliasedTableEnv(gym.Env):
         ``_idle_intent()`` (CookAndReturn: "leave it cooking" = 0 while the item rests on the
         skillet; -1 elsewhere). -1 also means: released off every destination, or no
         progress toward any."""
+        if self._space is None:
+            raise RuntimeError("chunk_intent: call reset() first (the episode has no state yet)")
         actions = np.asarray(actions, dtype=np.float64)
         if actions.ndim != 2 or actions.shape[1] != 3 or len(actions) == 0:
             raise ValueError(f"actions have shape {actions.shape}; accepted: (H, 3) with H >= 1")
@@ -644,6 +650,8 @@ def expert_action(env: gym.Env) -> np.ndarray:
     the return leg. Episodes differ by layout and start, so demos are multimodal across
     episodes, yet each episode commits to one continuation."""
     e: AliasedTableEnv = env.unwrapped
+    if e._space is None:
+        raise RuntimeError("expert_action: call env.reset() first (the episode has no state yet)")
     agent = np.array(e.agent.position)
     obj = np.array(e.obj.position)
     if e.holding:
@@ -706,35 +714,26 @@ class Demos:
 
     def save(self, path) -> None:
         """Write a compressed ``.npz`` (atomically: temporary file, then rename)."""
-        import os
-        import tempfile
         path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=folder)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(
-                    f, format_version=np.int64(DEMO_FORMAT_VERSION),
-                    task_id=np.str_(self.task_id), instruction=np.str_(self.instruction),
-                    image_size=np.int64(self.image_size), seed=np.int64(self.seed),
-                    cache_key=np.str_(self.cache_key),
-                    **{k: getattr(self, k) for k in DEMO_ARRAYS})
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        atomic_write(path, lambda f: np.savez_compressed(
+            f, format_version=np.int64(DEMO_FORMAT_VERSION),
+            task_id=np.str_(self.task_id), instruction=np.str_(self.instruction),
+            image_size=np.int64(self.image_size), seed=np.int64(self.seed),
+            cache_key=np.str_(self.cache_key), **{k: getattr(self, k) for k in DEMO_ARRAYS}))
 
     @classmethod
     def load(cls, path) -> "Demos":
         """Read a file written by ``save``; a file of another format version, with missing
         fields or with inconsistent shapes raises ``ValueError``. No pickled objects."""
         try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError) as err:
-            raise ValueError(f"{path}: not a readable demo file ({err})") from err
+            z = np.load(path, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError(f"it holds a single {type(z).__name__}, not an .npz archive")
+            with z:
+                data = {k: z[k] for k in z.files}  # reads (and CRC-checks) every member
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+            raise ValueError(f"{path}: not a demo file, or a damaged one ({err})") from err
         version = int(data.get("format_version", -1))
         if version != DEMO_FORMAT_VERSION:
             raise ValueError(f"{path}: demo format version {version}; accepted: "
@@ -827,7 +826,6 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
     If ``path`` is given and holds demos made with the same arguments by the same version of
     this file (its hash is part of the cache key), they are loaded instead; otherwise the new
     demos are saved there. Failed expert episodes are skipped."""
-    import os
     task_id = resolve_task(task_id)
     if not 1 <= n_episodes < 10**6:
         raise ValueError(f"n_episodes={n_episodes}; accepted: 1 <= n_episodes < 1000000")
@@ -835,8 +833,9 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
     if path is not None and os.path.exists(path):
         try:
             demos = Demos.load(path)
-        except ValueError:
-            demos = None  # an old or broken cache file is simply made again
+        except ValueError as err:  # an old or broken cache file is made again
+            warnings.warn(f"demo cache damaged or outdated, collecting the demos again: {err}")
+            demos = None
         if demos is not None and demos.cache_key == key:
             return demos
     cols: dict[str, list] = {k: [] for k in DEMO_ARRAYS}

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import json
@@ -42,10 +43,12 @@ import evaluation
 import intentvla_backbones  # noqa: F401  (registers the full-size encoders by name)
 import intentvla_mini as ivm
 import toy_env
-from run_utils import ProgressBar, code_hash, read_json, seed_everything, write_json, atomic_write
+from run_utils import (ProgressBar, RunLock, atomic_write, check_writable, check_zip, code_hash, read_json,
+                       seed_everything, write_json)
 
 DEFAULT_TASKS = ("IntentVLAMini/MoveBlockOutAndBack-v0", "IntentVLAMini/MoveBlockToOtherGrid-v0")
 RESULTS_FILE = "results.json"
+RUN_FILE = "run.json"  # a run folder's settings, and whether the run finished
 # Model fields fixed by the toy tasks or set per policy, so not command-line flags.
 FIXED_MODEL_FIELDS = ("variant", "image_size", "proprio_dim", "action_dim", "geometry_dim",
                       "instructions", "num_intents")
@@ -258,8 +261,54 @@ def training_fields(cfg: TrainConfig) -> dict:
     return json.loads(json.dumps(fields))
 
 
+def run_fingerprint(cfg: TrainConfig) -> dict:
+    """The settings that make a run folder's numbers: the training settings except the list of
+    policies (each policy has a folder of its own)."""
+    fields = training_fields(cfg)
+    fields.pop("policies")
+    return fields
+
+
+def write_run_record(cfg: TrainConfig, finished: bool) -> None:
+    write_json(os.path.join(cfg.out, RUN_FILE), {"settings": run_fingerprint(cfg), "finished": finished})
+
+
+def run_folder_mismatch(cfg: TrainConfig, require_finished: bool = True) -> str:
+    """Why ``cfg.out`` is not (or cannot become) a run of ``cfg``'s settings ('' if it is):
+    the one check behind --resume, --eval-only, a fresh run into a used folder and the
+    notebooks' stored runs. A folder without a run record is free unless a finished run is
+    required."""
+    path = os.path.join(cfg.out, RUN_FILE)
+    if not os.path.exists(path):
+        return f"{cfg.out} holds no finished run ({path} is missing)" if require_finished else ""
+    record = read_json(path)
+    if not isinstance(record, dict) or not isinstance(record.get("settings"), dict):
+        raise ValueError(f"{path}: not a run record; accepted: a JSON object with 'settings' and 'finished'")
+    saved, now = record["settings"], run_fingerprint(cfg)
+    saved, now = _flat(saved), _flat(now)
+    changed = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)}
+    if changed:
+        return (f"{cfg.out} was made with other settings (stored, wanted): {changed}; accepted: the same "
+                "settings, or another --out")
+    if require_finished and not record.get("finished"):
+        return f"{cfg.out} holds an unfinished run (run it to the end, or continue it with --resume)"
+    return ""
+
+
+def _flat(settings: dict) -> dict:
+    """Settings with the model's fields beside the run's, as model.<field>."""
+    model = settings.get("model") or {}
+    return {**{k: v for k, v in settings.items() if k != "model"}, **{f"model.{k}": v for k, v in model.items()}}
+
+
+class TrainingDiverged(ValueError):
+    """A non-finite loss or gradient: training stops at that step, the last good checkpoint kept."""
+
+
 def load_checkpoint(path: str) -> dict:
-    """Read a training checkpoint without unpickling code (weights_only=True)."""
+    """Read a training checkpoint without unpickling code (weights_only=True); a damaged file
+    (zip checksums) is refused."""
+    check_zip(path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, foreign pickle: all mean "not our checkpoint"
@@ -570,13 +619,15 @@ class Checkpoint:
     """``<out>/<variant>/checkpoint.pt``: weights, optimiser, step, RNG states, log and the
     training settings, written atomically by rank 0; ``restore`` checks the settings."""
 
-    def __init__(self, path: str, cfg: TrainConfig, rank: int):
-        self.path, self.cfg, self.rank = path, cfg, rank
+    def __init__(self, path: str, cfg: TrainConfig, rank: int, variant: str):
+        self.path, self.cfg, self.rank, self.variant = path, cfg, rank, variant
+        self.last_step: int | None = None  # the step of the last checkpoint written
 
     def save(self, policy, opt, gen, step: int, log: dict) -> None:
+        self.last_step = step
         if self.rank:
             return
-        state = {"model": policy.state_dict(), "optim": opt.state_dict(), "step": step,
+        state = {"model": policy.state_dict(), "optim": opt.state_dict(), "step": step, "variant": self.variant,
                  "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "log": log,
                  "train_config": json.dumps(training_fields(self.cfg))}
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
@@ -584,6 +635,12 @@ class Checkpoint:
 
     def restore(self, policy, opt, gen) -> tuple[dict, int]:
         ckpt = load_checkpoint(self.path)
+        if ckpt.get("variant", self.variant) != self.variant:
+            raise ValueError(f"{self.path}: a checkpoint of the {ckpt['variant']!r} policy; accepted: one of "
+                             f"{self.variant!r} (the folder's own)")
+        step = ckpt["step"]
+        if not isinstance(step, int) or not 0 <= step <= self.cfg.steps:
+            raise ValueError(f"{self.path}: step {step}; accepted: 0 <= step <= {self.cfg.steps} (--steps)")
         saved = json.loads(ckpt.get("train_config", "{}"))
         changed = {k: (saved.get(k), v) for k, v in training_fields(self.cfg).items() if saved.get(k) != v}
         if changed:
@@ -619,6 +676,18 @@ class CtrlC:
         if self.in_main:
             signal.signal(signal.SIGINT, self.previous if self.previous is not None else signal.SIG_DFL)
         return False
+
+
+def check_finite_step(variant: str, step: int, loss: float, grad_norm: float, cfg: TrainConfig,
+                      ckpt: Checkpoint) -> None:
+    """Stop at the first non-finite loss or gradient, before the update reaches the weights."""
+    if math.isfinite(loss) and math.isfinite(grad_norm):
+        return
+    what = f"the loss is {loss}" if not math.isfinite(loss) else f"the gradient norm is {grad_norm}"
+    kept = (f"the last good checkpoint is {ckpt.path} (step {ckpt.last_step})" if ckpt.last_step is not None
+            else "no checkpoint was written yet")
+    raise TrainingDiverged(f"[{variant}] step {step + 1}: {what}, not finite; the likely cause: a learning "
+                           f"rate too high (--lr {cfg.lr:g}; the default is 1e-3); {kept}")
 
 
 def agree_across_ranks(elapsed: float, halt: bool, world: int) -> tuple[float, bool]:
@@ -663,7 +732,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     gen = torch.Generator().manual_seed(cfg.seed)  # the batches' random stream
     log = {"step": [], "loss": [], "held_out_loss": [], "gate": [], "lr": [],
            "pretrain_seconds": 0.0, "context_pretrain_seconds": 0.0, "train_seconds": 0.0}
-    ckpt, step = Checkpoint(os.path.join(run_dir, "checkpoint.pt"), cfg, rank), 0
+    ckpt, step = Checkpoint(os.path.join(run_dir, "checkpoint.pt"), cfg, rank, variant), 0
     if cfg.resume and os.path.exists(ckpt.path):
         log, step = ckpt.restore(policy, opt, gen)
         print(f"[{variant}] resumed from {ckpt.path} at step {step}")
@@ -707,7 +776,8 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                     loss = loss.detach().clone()
                     dist.all_reduce(loss)
                     loss /= world
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+                grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+                check_finite_step(variant, step, loss.item(), float(grad_norm), cfg, ckpt)
                 opt.step()
                 step += 1
                 log["train_seconds"] = time.time() - t_start
@@ -746,9 +816,29 @@ def run(cfg: TrainConfig) -> list[dict]:
     rank, world = distributed()
     if world > 1 and cfg.eval_only:
         raise ValueError("--eval-only under torchrun; accepted: evaluate in one process")
+    if cfg.eval_only and not os.path.isdir(cfg.out):
+        raise ValueError(f"--eval-only: {cfg.out} holds no finished run (no such folder); accepted: the "
+                         "--out of a finished run")
+    if rank == 0:  # before any work: the folder must take the results, and be this run's alone
+        check_writable(cfg.out, create=not cfg.eval_only)
+    with RunLock(cfg.out) if rank == 0 else contextlib.nullcontext():
+        if rank == 0:
+            why = run_folder_mismatch(cfg, require_finished=cfg.eval_only)
+            if why:
+                raise ValueError(why)
+            if not cfg.eval_only:
+                write_run_record(cfg, finished=False)
+        records = _run_in_folder(cfg, rank, world)
+        if rank == 0 and not cfg.eval_only:
+            write_run_record(cfg, finished=True)
+    print(f"wall time of the whole job: {time.time() - t_job:.0f}s; results in {cfg.out}")
+    return records
+
+
+def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
+    """``run`` inside its locked folder: demos, training, evaluation, results and figures."""
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // world))
     seed_everything(cfg.seed)
-    os.makedirs(cfg.out, exist_ok=True)
     task_ids = cfg.task_ids()
     if rank:  # rank 0 writes the demo cache first, then the others read it
         dist.barrier()
@@ -787,7 +877,6 @@ def run(cfg: TrainConfig) -> list[dict]:
             files.append(evaluation.plot_rollouts(policies, task_id, toy_env.episode_seeds(cfg.seed, 1, "eval")[0],
                                                   cfg.out, cfg.model_samples, cfg.history_ablation, suffix))
         print("figures: " + ", ".join(files))
-    print(f"wall time of the whole job: {time.time() - t_job:.0f}s; results in {cfg.out}")
     return records
 
 

@@ -30,7 +30,7 @@ import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
 import train_toy as tt  # noqa: E402
 from evaluation import intent_distribution, p_switch, p_switch_theory  # noqa: E402
-from run_utils import seed_everything  # noqa: E402
+from run_utils import read_json, seed_everything  # noqa: E402
 from train_toy import TrainConfig  # noqa: E402
 
 Tensor = torch.Tensor
@@ -130,16 +130,27 @@ def _null_to_nan(obj):
     return obj
 
 
+def _results(path: str) -> list:
+    """The records of a results file, checked: a list of JSON objects, else ValueError naming it."""
+    records = read_json(path)
+    if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
+        raise ValueError(f"{path}: not a results file; accepted: a JSON list of records (objects)")
+    return records
+
+
 def stored_run_mismatch(cfg: TrainConfig) -> str:
     """Why ``cfg.out`` does not hold the finished run of ``cfg`` ('' if it does): results.json
     with one record per (variant, task), no history ablation, made by this code
     (``code_version``: the task and model code) with the same model config, training settings
-    (``training_fields``), evaluation episodes and model samples, and every policy folder."""
+    (``training_fields``), evaluation episodes and model samples, and every policy folder;
+    and the folder's run record (``train_toy.run_folder_mismatch``) says it finished."""
+    why = tt.run_folder_mismatch(cfg)
+    if why:
+        return why
     path = os.path.join(cfg.out, tt.RESULTS_FILE)
     if not os.path.exists(path):
         return f"{path} is missing"
-    with open(path) as f:
-        records = json.load(f)
+    records = _results(path)
     want = {(v, t) for v in cfg.variants() for t in cfg.task_ids()}
     have = {(r.get("policy"), r.get("task")) for r in records}
     if have != want:
@@ -180,8 +191,7 @@ def load_or_train(cfg: TrainConfig) -> TrainedRun:
         tt.run(cfg)
     else:
         print(f"loaded the finished run in {cfg.out} (same settings; delete it to retrain)")
-    with open(os.path.join(cfg.out, tt.RESULTS_FILE)) as f:
-        records = [_null_to_nan(r) for r in json.load(f)]
+    records = [_null_to_nan(r) for r in _results(os.path.join(cfg.out, tt.RESULTS_FILE))]
     policies = {v: ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, v)).eval()
                 for v in cfg.variants()}
     return TrainedRun(cfg, policies, records, trained)

@@ -482,7 +482,7 @@ def test_save_load_round_trip_and_corrupt_files(tmp_path):
     weights = tmp_path / "ckpt" / "model.pt"
     raw = weights.read_bytes()
     weights.write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(ValueError, match=r"model\.pt: not a readable weights file"):
+    with pytest.raises(ValueError, match=r"model\.pt: (damaged|not a readable weights file)"):
         ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
     other, _, _ = build("intent", d_model=48)  # same keys, other shapes

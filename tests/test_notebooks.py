@@ -192,6 +192,7 @@ def test_fast_configs_and_the_stored_run_check(tmp_path, monkeypatch):
     assert lh.opposite_grid_job().task_ids() == [lh.OPPOSITE_GRID_TASK]
     cfg = tt.TrainConfig(out=str(tmp_path), n_demos=10, eval_episodes=1)
     assert "missing" in lh.stored_run_mismatch(cfg)
+    tt.write_run_record(cfg, finished=True)
     records = [{"policy": v, "task": t, "code_version": tt.code_version(),
                 "config": {"train": {**tt.training_fields(cfg), "eval_episodes": 1, "model_samples": 16,
                                      "history_ablation": "none"},

@@ -337,7 +337,7 @@ def test_demo_file_round_trip_and_errors(tmp_path):
     with pytest.raises(ValueError, match="field 'images' has shape"):
         toy_env.Demos.load(tmp_path / "shape.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
-    with pytest.raises(ValueError, match="not a readable demo file"):
+    with pytest.raises(ValueError, match="not a demo file"):
         toy_env.Demos.load(tmp_path / "junk.npz")
 
 
