@@ -11,11 +11,12 @@ What lives here, top to bottom
     * The geometry pretrainings that stand in for the backbones' own: ``pretrain_context_encoder``
       (q_psi) and ``pretrain_history_encoder`` (g_phi, no intent labels, frozen afterwards).
     * ``train_policy``: AdamW with warm-up, a late cosine decay and gradient clipping; resume,
-      Ctrl-C and data-parallel plumbing live in small helpers around it.
+      Ctrl-C, divergence and data-parallel plumbing live in ``train_plumbing.py``.
     * ``run`` and ``main``: demos, training, evaluation (``evaluation.py``), results.json, figures.
 
 What does not live here: the model (intentvla_mini.py), the tasks (toy_env.py), the metrics and
-closed-loop evaluation (evaluation.py), the notebooks' helpers (notebooks/lesson_helpers.py).
+closed-loop evaluation (evaluation.py), checkpoints, locks and the other plumbing
+(train_plumbing.py, run_utils.py), the notebooks' helpers (notebooks/lesson_helpers.py).
 """
 from __future__ import annotations
 
@@ -27,10 +28,8 @@ import inspect
 import json
 import math
 import os
-import signal
 import sys
 import textwrap
-import threading
 import time
 import warnings
 
@@ -43,12 +42,13 @@ import evaluation
 import intentvla_backbones  # noqa: F401  (registers the full-size encoders by name)
 import intentvla_mini as ivm
 import toy_env
-from run_utils import (ProgressBar, RunLock, atomic_write, check_writable, check_zip, code_hash, read_json,
-                       seed_everything, write_json)
+import train_plumbing
+from run_utils import ProgressBar, RunLock, check_writable, code_hash, read_json, seed_everything, write_json
+from train_plumbing import (Checkpoint, CtrlC, TrainingDiverged, agree_across_ranks, check_finite_step,  # noqa: F401
+                            check_ranks_agree, distributed, load_checkpoint, record_mismatch, write_record)
 
 DEFAULT_TASKS = ("IntentVLAMini/MoveBlockOutAndBack-v0", "IntentVLAMini/MoveBlockToOtherGrid-v0")
 RESULTS_FILE = "results.json"
-RUN_FILE = "run.json"  # a run folder's settings, and whether the run finished
 # Model fields fixed by the toy tasks or set per policy, so not command-line flags.
 FIXED_MODEL_FIELDS = ("variant", "image_size", "proprio_dim", "action_dim", "geometry_dim",
                       "instructions", "num_intents")
@@ -227,28 +227,14 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        model=dataclasses.replace(toy_model_config(), **model))
 
 
-# ----------------------------------------------------------------------------- plumbing
-def distributed() -> tuple[int, int]:
-    """(rank, world size). Under ``torchrun --nproc-per-node N train_toy.py ...`` this joins
-    the process group (gloo: CPU processes; the backend PyTorch picks for cuda otherwise) once;
-    a plain run is (0, 1)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
-        return 0, 1
-    if not dist.is_initialized():
-        cuda = torch.cuda.is_available()
-        if cuda:  # one GPU per process: cuda means this rank's own
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group(None if cuda else "gloo")
-    return dist.get_rank(), world
-
-
+# ----------------------------------------------------------------------------- run identity
 def code_version() -> str:
-    """Short hash of the code that can change a result (tasks, model, training, evaluation;
+    """Short hash of the code that can change a result (tasks, model, training and its
+    data-parallel plumbing, evaluation;
     docstrings, comments, figures and command lines left out), stored in every results record:
     which code made a number, and whether a stored run is still this code's."""
     parts = ((toy_env, toy_env.PRESENTATION), (ivm, ()), (evaluation, evaluation.PRESENTATION),
-             (sys.modules[__name__], ("build_parser", "config_from_args", "main")))
+             (train_plumbing, ()), (sys.modules[__name__], ("build_parser", "config_from_args", "main")))
     return code_hash([m.__file__ for m, _ in parts], [name for _, skip in parts for name in skip])
 
 
@@ -270,52 +256,15 @@ def run_fingerprint(cfg: TrainConfig) -> dict:
 
 
 def write_run_record(cfg: TrainConfig, finished: bool) -> None:
-    write_json(os.path.join(cfg.out, RUN_FILE), {"settings": run_fingerprint(cfg), "finished": finished})
+    """``<out>/run.json``: this run's settings (``run_fingerprint``) and whether it finished."""
+    write_record(cfg.out, run_fingerprint(cfg), finished)
 
 
 def run_folder_mismatch(cfg: TrainConfig, require_finished: bool = True) -> str:
     """Why ``cfg.out`` is not (or cannot become) a run of ``cfg``'s settings ('' if it is):
     the one check behind --resume, --eval-only, a fresh run into a used folder and the
-    notebooks' stored runs. A folder without a run record is free unless a finished run is
-    required."""
-    path = os.path.join(cfg.out, RUN_FILE)
-    if not os.path.exists(path):
-        return f"{cfg.out} holds no finished run ({path} is missing)" if require_finished else ""
-    record = read_json(path)
-    if not isinstance(record, dict) or not isinstance(record.get("settings"), dict):
-        raise ValueError(f"{path}: not a run record; accepted: a JSON object with 'settings' and 'finished'")
-    saved, now = record["settings"], run_fingerprint(cfg)
-    saved, now = _flat(saved), _flat(now)
-    changed = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)}
-    if changed:
-        return (f"{cfg.out} was made with other settings (stored, wanted): {changed}; accepted: the same "
-                "settings, or another --out")
-    if require_finished and not record.get("finished"):
-        return f"{cfg.out} holds an unfinished run (run it to the end, or continue it with --resume)"
-    return ""
-
-
-def _flat(settings: dict) -> dict:
-    """Settings with the model's fields beside the run's, as model.<field>."""
-    model = settings.get("model") or {}
-    return {**{k: v for k, v in settings.items() if k != "model"}, **{f"model.{k}": v for k, v in model.items()}}
-
-
-class TrainingDiverged(ValueError):
-    """A non-finite loss or gradient: training stops at that step, the last good checkpoint kept."""
-
-
-def load_checkpoint(path: str) -> dict:
-    """Read a training checkpoint without unpickling code (weights_only=True); a damaged file
-    (zip checksums) is refused."""
-    check_zip(path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated zip, foreign pickle: all mean "not our checkpoint"
-        raise ValueError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
-    if not isinstance(ckpt, dict) or not {"model", "optim", "step"} <= set(ckpt):
-        raise ValueError(f"{path}: not a train_toy checkpoint (keys model, optim, step)")
-    return ckpt
+    notebooks' stored runs (``train_plumbing.record_mismatch``)."""
+    return record_mismatch(cfg.out, run_fingerprint(cfg), require_finished)
 
 
 # ----------------------------------------------------------------------------- data
@@ -615,101 +564,6 @@ def held_out_loss(policy: ivm.IntentVLAPolicy, batch: dict, seed: int = 1234) ->
     return loss
 
 
-class Checkpoint:
-    """``<out>/<variant>/checkpoint.pt``: weights, optimiser, step, RNG states, log and the
-    training settings, written atomically by rank 0; ``restore`` checks the settings."""
-
-    def __init__(self, path: str, cfg: TrainConfig, rank: int, variant: str):
-        self.path, self.cfg, self.rank, self.variant = path, cfg, rank, variant
-        self.last_step: int | None = None  # the step of the last checkpoint written
-
-    def save(self, policy, opt, gen, step: int, log: dict) -> None:
-        self.last_step = step
-        if self.rank:
-            return
-        state = {"model": policy.state_dict(), "optim": opt.state_dict(), "step": step, "variant": self.variant,
-                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "log": log,
-                 "train_config": json.dumps(training_fields(self.cfg))}
-        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
-        atomic_write(self.path, lambda f: torch.save(state, f))
-
-    def restore(self, policy, opt, gen) -> tuple[dict, int]:
-        ckpt = load_checkpoint(self.path)
-        if ckpt.get("variant", self.variant) != self.variant:
-            raise ValueError(f"{self.path}: a checkpoint of the {ckpt['variant']!r} policy; accepted: one of "
-                             f"{self.variant!r} (the folder's own)")
-        step = ckpt["step"]
-        if not isinstance(step, int) or not 0 <= step <= self.cfg.steps:
-            raise ValueError(f"{self.path}: step {step}; accepted: 0 <= step <= {self.cfg.steps} (--steps)")
-        saved = json.loads(ckpt.get("train_config", "{}"))
-        changed = {k: (saved.get(k), v) for k, v in training_fields(self.cfg).items() if saved.get(k) != v}
-        if changed:
-            raise ValueError(f"{self.path}: --resume with other training settings (saved, now): "
-                             f"{changed}; accepted: the settings it was made with")
-        policy.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optim"])
-        gen.set_state(ckpt["generator"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        return ckpt["log"], int(ckpt["step"])
-
-
-class CtrlC:
-    """Ctrl-C only raises a flag, read at the top of the next step, so a checkpoint never holds
-    weights one update ahead of its step counter; a second Ctrl-C interrupts at once (then
-    nothing is saved: the state may be mid-update)."""
-
-    def __init__(self):
-        self.pressed, self.forced = False, False
-
-    def __enter__(self) -> "CtrlC":
-        self.in_main = threading.current_thread() is threading.main_thread()
-        self.previous = signal.signal(signal.SIGINT, self._handle) if self.in_main else None
-        return self
-
-    def _handle(self, *_):
-        if self.pressed:
-            self.forced = True
-            raise KeyboardInterrupt
-        self.pressed = True
-
-    def __exit__(self, *exc):
-        if self.in_main:
-            signal.signal(signal.SIGINT, self.previous if self.previous is not None else signal.SIG_DFL)
-        return False
-
-
-def check_finite_step(variant: str, step: int, loss: float, grad_norm: float, cfg: TrainConfig,
-                      ckpt: Checkpoint) -> None:
-    """Stop at the first non-finite loss or gradient, before the update reaches the weights."""
-    if math.isfinite(loss) and math.isfinite(grad_norm):
-        return
-    what = f"the loss is {loss}" if not math.isfinite(loss) else f"the gradient norm is {grad_norm}"
-    kept = (f"the last good checkpoint is {ckpt.path} (step {ckpt.last_step})" if ckpt.last_step is not None
-            else "no checkpoint was written yet")
-    raise TrainingDiverged(f"[{variant}] step {step + 1}: {what}, not finite; the likely cause: a learning "
-                           f"rate too high (--lr {cfg.lr:g}; the default is 1e-3); {kept}")
-
-
-def agree_across_ranks(elapsed: float, halt: bool, world: int) -> tuple[float, bool]:
-    """One decision for all data-parallel ranks: the slowest clock, anyone's Ctrl-C."""
-    if world == 1:
-        return elapsed, halt
-    shared = torch.tensor([elapsed, float(halt)], dtype=torch.float64)
-    dist.all_reduce(shared, op=dist.ReduceOp.MAX)
-    return shared[0].item(), bool(shared[1].item())
-
-
-def check_ranks_agree(policy: ivm.IntentVLAPolicy, variant: str, world: int) -> None:
-    """The ranks must hold the same weights, or the gradients were not shared."""
-    if world == 1:
-        return
-    sums = torch.stack([p.detach().double().sum() for p in policy.parameters()])
-    spread = torch.stack([sums, -sums])
-    dist.all_reduce(spread, op=dist.ReduceOp.MAX)  # max and -min of every checksum
-    if not torch.equal(spread[0], -spread[1]):
-        raise RuntimeError(f"[{variant}] the {world} processes ended with different weights")
-
-
 def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos],
                  interrupt_at: int | None = None) -> tuple[ivm.IntentVLAPolicy, dict]:
     """Train one multi-task policy of ``variant`` on ``demos``; returns it and its log.
@@ -732,7 +586,8 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     gen = torch.Generator().manual_seed(cfg.seed)  # the batches' random stream
     log = {"step": [], "loss": [], "held_out_loss": [], "gate": [], "lr": [],
            "pretrain_seconds": 0.0, "context_pretrain_seconds": 0.0, "train_seconds": 0.0}
-    ckpt, step = Checkpoint(os.path.join(run_dir, "checkpoint.pt"), cfg, rank, variant), 0
+    ckpt = Checkpoint(os.path.join(run_dir, "checkpoint.pt"), training_fields(cfg), cfg.steps, rank, variant)
+    step = 0
     if cfg.resume and os.path.exists(ckpt.path):
         log, step = ckpt.restore(policy, opt, gen)
         print(f"[{variant}] resumed from {ckpt.path} at step {step}")
@@ -777,7 +632,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                     dist.all_reduce(loss)
                     loss /= world
                 grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-                check_finite_step(variant, step, loss.item(), float(grad_norm), cfg, ckpt)
+                check_finite_step(variant, step, loss.item(), float(grad_norm), cfg.lr, ckpt)
                 opt.step()
                 step += 1
                 log["train_seconds"] = time.time() - t_start
@@ -852,6 +707,8 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
             policies[variant] = ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, variant))
             log_path = os.path.join(cfg.out, variant, "train_log.json")
             logs[variant] = read_json(log_path) if os.path.exists(log_path) else {"step": [], "train_seconds": float("nan")}
+            if not isinstance(logs[variant], dict):
+                raise ValueError(f"{log_path}: not a training log; accepted: a JSON object (train_log.json)")
         else:
             policies[variant], logs[variant] = train_policy(variant, cfg, demos)
     if rank:

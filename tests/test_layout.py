@@ -10,7 +10,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODULES = {"run_utils": "run_utils.py", "toy_env": "toy_env.py", "intentvla_mini": "intentvla_mini.py",
            "intentvla_backbones": "intentvla_backbones.py", "evaluation": "evaluation.py",
-           "train_toy": "train_toy.py", "lesson_helpers": "notebooks/lesson_helpers.py"}
+           "train_plumbing": "train_plumbing.py", "train_toy": "train_toy.py", "lesson_helpers": "notebooks/lesson_helpers.py"}
 
 
 def project_imports(name: str) -> set[str]:

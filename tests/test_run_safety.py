@@ -16,6 +16,9 @@ import run_utils
 import toy_env
 import train_toy as tt
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "notebooks"))
+import lesson_helpers as lh  # noqa: E402
+
 
 def tiny(tmp_path, **kw):
     base = dict(tasks="MoveBlockToOtherGrid", policies="frame", steps=4, eval_every=2, n_demos=10,
@@ -55,6 +58,15 @@ def test_a_second_run_into_a_locked_folder_is_refused_and_a_stale_lock_taken_ove
     with pytest.warns(UserWarning, match="stale lock"):
         with run_utils.RunLock(str(folder)):
             assert (folder / run_utils.LOCK_FILE).read_text().strip() == str(os.getpid())
+
+
+def test_the_job_refuses_a_folder_another_run_holds_before_any_work(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(tt, "load_demos", lambda *a, **k: calls.append(1))
+    with run_utils.RunLock(str(tmp_path / "run")):
+        with pytest.raises(ValueError, match="in use by process"):
+            tt.run(tiny(tmp_path))
+    assert not calls
 
 
 def test_a_run_with_other_settings_into_a_finished_folder_is_refused(tmp_path, monkeypatch):
@@ -225,6 +237,10 @@ def test_corrupt_json_files_are_named(tmp_path):
     path.write_text("{not json")
     with pytest.raises(ValueError, match=f"{path}: not a readable JSON file"):
         run_utils.read_json(str(path))
+    results = tmp_path / "results.json"
+    results.write_text('{"a": 1}')
+    with pytest.raises(ValueError, match=f"{results}: not a results file"):
+        lh._results(str(results))
 
 
 def test_written_files_follow_the_umask(tmp_path):
