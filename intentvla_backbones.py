@@ -1,7 +1,7 @@
 """Adapters that plug full-size backbones into IntentVLA-mini's encoder hooks (an optional extra).
 
     pip install -r requirements-backbones.txt     # transformers, timm (and torchvision for timm)
-    # vggt is not on PyPI: install it from its own repository (see VGGTHistoryEncoder)
+    # vggt is not on PyPI: install it from source without its pins (VGGT_INSTALL)
 
 Importing this module registers them in intentvla_mini's registries (``register_context_encoder``,
 ``register_history_encoder``; train_toy.py imports it) as
@@ -23,6 +23,7 @@ from __future__ import annotations
 import importlib
 import importlib.machinery
 import importlib.util
+import inspect
 import os
 import sys
 
@@ -34,8 +35,14 @@ import intentvla_mini as ivm
 
 Tensor = torch.Tensor
 EXTRA = "pip install -r requirements-backbones.txt"
-VGGT_INSTALL = ("pip install git+https://github.com/facebookresearch/vggt (it is not on PyPI; "
-                "weights: facebook/VGGT-1B)")
+# vggt's own requirements pin numpy<2 (pip would replace numpy 2.x by 1.26.4) and pull opencv-python,
+# which the model code never imports: install the three packages the model needs, then vggt without
+# its requirements (checked in a fresh venv with torch 2.13.0 and numpy 2.4.6, which stay; `pip check`
+# then reports vggt's unmet numpy<2 and opencv-python, which is expected).
+VGGT_INSTALL = ("pip install einops==0.8.2 huggingface_hub==2.4.0 safetensors==0.8.0 && "
+                "pip install --no-deps git+https://github.com/facebookresearch/vggt "
+                "(vggt is not on PyPI; weights: facebook/VGGT-1B)")
+VGGT_HEAD_FLAGS = ("enable_camera", "enable_point", "enable_depth", "enable_track")
 _TORCHVISION_STUB = None  # keeps the placeholder op schemas alive (a Library deregisters when freed)
 
 
@@ -282,11 +289,26 @@ def select_camera_and_register_tokens(aggregated_tokens: Tensor, patch_start_idx
     return aggregated_tokens[:, :, : ivm.N_SPECIAL].reshape(b, k * ivm.N_SPECIAL, c)
 
 
+def vggt_aggregator_only_kwargs(vggt_class) -> dict:
+    """``{enable_camera: False, ...}`` where ``vggt_class.__init__`` takes VGGT's four head flags
+    (vggt from July 2025 on), so that from_pretrained builds the aggregator alone; ``{}`` where it
+    does not (the March 2025 release, which builds every head). The aggregator's weights load the
+    same either way (from_pretrained loads non-strictly: the heads' weights are skipped)."""
+    try:
+        params = inspect.signature(vggt_class.__init__).parameters
+    except (TypeError, ValueError):
+        return {}
+    return {flag: False for flag in VGGT_HEAD_FLAGS} if all(f in params for f in VGGT_HEAD_FLAGS) else {}
+
+
 class VGGTHistoryEncoder(nn.Module):
     """g_phi = VGGT's aggregator (the paper's frozen VGGT-1B): the window's K frames go in
     together, oldest first (the first is VGGT's reference frame), and U_t is token 0 (camera)
     and tokens 1..4 (registers) of every frame in the aggregator's last layer. Its camera,
-    depth, point and track heads are dropped. Because of its global attention a frame's tokens
+    depth, point and track heads are not built where vggt's constructor can leave them out
+    (``vggt_aggregator_only_kwargs``; older vggt builds them and they are dropped after loading).
+    Frames are cast to the aggregator's dtype (bf16 when frozen under bf16), so the adapter also
+    runs outside autocast. Because of its global attention a frame's tokens
     depend on the whole window, so it has no per-frame split: the policy runs it on the window
     frames of every sample (no caching; not for the memory variant). U_t has width 2 x 1024 =
     2048 for VGGT-1B: set config.history_dim = 2048.
@@ -294,8 +316,11 @@ class VGGTHistoryEncoder(nn.Module):
     kwargs (config.history_encoder_kwargs):
       model_name_or_path  a local folder or hub id for VGGT.from_pretrained (default "facebook/VGGT-1B")
       image_size          frames are resized to it, a multiple of 14 (default 518, VGGT's)
-      samples_per_call    samples per aggregator call (default 1): the aggregator keeps all 24
-                          layers' outputs, about 2 GB in bf16 for one 16-frame window at 518 px
+      samples_per_call    samples per aggregator call (default 1): the aggregator returns the
+                          tokens of every layer it keeps, for one 16-frame window at 518 px in
+                          bf16 2.16 GB where vggt keeps all 24 layers (releases before May 2026)
+                          and 0.36 GB where it keeps layers 4, 11, 17 and 23 only (May 2026 on)
+                          (benchmarks/vggt_memory.py)
     """
 
     def __init__(self, cfg: ivm.IntentVLAConfig, model_name_or_path: str = "facebook/VGGT-1B",
@@ -310,7 +335,7 @@ class VGGTHistoryEncoder(nn.Module):
             raise ivm.bad_value("vggt image_size", image_size, "a multiple of 14 (VGGT's patch size)")
         if not isinstance(samples_per_call, int) or samples_per_call < 1:
             raise ivm.bad_value("vggt samples_per_call", samples_per_call, "an integer >= 1")
-        self.aggregator = VGGT.from_pretrained(model_name_or_path).aggregator
+        self.aggregator = VGGT.from_pretrained(model_name_or_path, **vggt_aggregator_only_kwargs(VGGT)).aggregator
         self.aggregator.to(_weight_dtype(cfg, cfg.freeze_history_encoder))
         self.image_size, self.samples_per_call = image_size, samples_per_call
 
@@ -319,10 +344,12 @@ class VGGTHistoryEncoder(nn.Module):
         b, k = frames.shape[:2]
         side = self.image_size
         x = _resize(frames.flatten(0, 1), (side, side), "bilinear").view(b, k, 3, side, side)
+        x = x.to(next(self.aggregator.parameters()).dtype)  # bf16 weights when frozen under bf16
         out = []
         for i in range(0, b, self.samples_per_call):
             result = self.aggregator(x[i: i + self.samples_per_call])
-            # (tokens of every layer, patch_start_idx); some versions return a middle element too
+            # (tokens per layer, patch_start_idx); some versions return a middle element too, and
+            # from May 2026 the list holds None for the layers it does not keep (the last is kept)
             layers, start = result[0], result[-1]
             out.append(select_camera_and_register_tokens(layers[-1], int(start)).float())
         return torch.cat(out)

@@ -2,7 +2,7 @@
 
 The policy is the scripted expert, except that while it carries the object it re-draws its
 destination uniformly among the destinations the current frame leaves plausible at every
-decision (every ``--replan`` steps), as a frame-only policy that has learned the demos
+decision (every ``--n-action-steps`` steps), as a frame-only policy that has learned the demos
 perfectly would. Plausible: a destination z such that the carried object lies on the straight
 line between z and another place (the expert carries along such lines both ways), so two on
 the two-place tasks, and two (a diagonal) or four (at the exact centre) on the 2x2 grid. In
@@ -10,7 +10,7 @@ CookAndReturn's dwell the frame does not tell whether the item has cooked: there
 "wait" or "take it back" at every decision. It prints, per task, the success rate with a
 Wilson 95% interval within the task's step limit, and the switch probability 1 - 1/M.
 
-    python benchmarks/aliasing_ceiling.py [--episodes 200] [--replan 4] [--seed 0]
+    python benchmarks/aliasing_ceiling.py [--episodes 200] [--n-action-steps 4] [--seed 0]
 """
 from __future__ import annotations
 
@@ -44,14 +44,14 @@ def plausible_destinations(env) -> np.ndarray:
     return np.array(keep if keep else range(len(dests)))
 
 
-def uncommitted_episode(task_id: str, seed: int, replan: int, rng: np.random.Generator) -> bool:
+def uncommitted_episode(task_id: str, seed: int, n_action_steps: int, rng: np.random.Generator) -> bool:
     env = toy_env.make_env(task_id)
     env.reset(seed=seed)
     u = env.unwrapped
     dest, waiting = None, None
     for t in range(toy_env.TASKS[task_id].max_episode_steps):
         expert = toy_env.expert_action(env)
-        decision = t % replan == 0
+        decision = t % n_action_steps == 0
         if u.holding:
             if decision or dest is None:
                 dest = u.intent_destinations()[rng.choice(plausible_destinations(u))]
@@ -74,15 +74,15 @@ def uncommitted_episode(task_id: str, seed: int, replan: int, rng: np.random.Gen
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=200, help="episodes per task")
-    parser.add_argument("--replan", type=int, default=4, help="steps between decisions (r)")
+    parser.add_argument("--n-action-steps", type=int, default=4, help="r, steps between decisions (as the policies' n_action_steps)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes and draws")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
-    print(f"uncommitted expert, r = {args.replan}, {args.episodes} held-out episodes per task")
+    print(f"uncommitted expert, r = {args.n_action_steps}, {args.episodes} held-out episodes per task")
     print(f"{'task':26s} {'success':>8s} {'95% CI':>13s} {'1 - 1/M':>8s}")
     for task_id, spec in toy_env.TASKS.items():
         seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
-        wins = sum(uncommitted_episode(task_id, s, args.replan, rng) for s in seeds)
+        wins = sum(uncommitted_episode(task_id, s, args.n_action_steps, rng) for s in seeds)
         lo, hi = wilson_interval(wins, len(seeds))
         print(f"{spec.name:26s} {wins / len(seeds):8.2f} {lo:6.2f}-{hi:4.2f} {1 - 1 / spec.num_intents:8.2f}")
 

@@ -356,7 +356,7 @@ def plot_aliasing_diagnostic(rows: list[dict], protocol: str = "cross"):
 
 
 def plot_aliased_frames(pair: dict, title: str = ""):
-    """The frames of ``toy_env.aliased_frames`` side by side as the policy sees them (48 px),
+    """The frames of ``aliased_frames`` side by side as the policy sees them (48 px),
     with their absolute difference amplified 50x in the last panel. Returns the (closed)
     figure."""
     import matplotlib.pyplot as plt
@@ -776,7 +776,7 @@ def averaged_chunk(result: dict, name: str, t: int) -> dict:
     """Temporal ensembling in one picture: at step t of a replayed episode, the chunks policy
     ``name`` drew, what each heads for, and their average. Returns {"ids" (n,), "mean_intent"
     (what the averaged chunk heads for; -1 = none), "paths" (n, H+1, 2) and "mean_path"
-    (H+1, 2) (``toy_env.planned_path`` from the gripper's position), "midpoint" of the two
+    (H+1, 2) (``planned_path`` from the gripper's position), "midpoint" of the two
     destinations, "end_to_destinations" (n_intents,) distance of the averaged path's end to each
     destination, "mean_travel" and "sample_travel" (median) path lengths}."""
     chunks = result["chunks"][name][t]

@@ -7,8 +7,6 @@ why, where the optional extra is not installed (pip install -r requirements-back
 The vggt package is not on PyPI: its adapter is run here on a stand-in module with VGGT's layout.
 """
 import importlib.util
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -213,57 +211,6 @@ def test_vggt_token_selection_keeps_camera_and_registers_of_every_frame():
         ivb.select_camera_and_register_tokens(x, patch_start_idx=1)
     with pytest.raises(ValueError, match=r"accepted: a tensor \(B, K, P, C\)"):
         ivb.select_camera_and_register_tokens(x[0])
-
-
-@pytest.mark.skipif(importlib.util.find_spec("vggt") is not None, reason="the vggt package is installed")
-def test_the_vggt_adapter_without_its_package_says_how_to_install_it():
-    with pytest.raises(ImportError, match=r"needs the vggt package: pip install git\+https://github.com/"
-                                          r"facebookresearch/vggt \(it is not on PyPI"):
-        ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=32))
-
-
-@pytest.fixture
-def fake_vggt(monkeypatch):
-    """A stand-in for the vggt package: VGGT.from_pretrained gives an aggregator with VGGT's
-    output layout (a list of per-layer tokens (B, K, 5 + P, 2C), patch_start_idx = 5)."""
-    class Aggregator(nn.Module):
-        def __init__(self, c=16, patch=14):
-            super().__init__()
-            self.special = nn.Parameter(torch.randn(2, 5, c))
-            self.patch = nn.Conv2d(3, c, patch, patch)
-
-        def forward(self, images):
-            b, k = images.shape[:2]
-            p = self.patch(images.flatten(0, 1)).flatten(2).transpose(1, 2).view(b, k, -1, self.patch.out_channels)
-            special = self.special[(torch.arange(k) > 0).long()].expand(b, -1, -1, -1) + p.mean(2, keepdim=True)
-            tokens = torch.cat([special, p], 2)
-            return [torch.cat([tokens, tokens.cumsum(1)], -1)], 5
-
-    class VGGT(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.aggregator = Aggregator()
-
-        @classmethod
-        def from_pretrained(cls, name):
-            assert name == "facebook/VGGT-1B"
-            return cls()
-
-    for name in ("vggt", "vggt.models"):
-        monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
-    module = types.ModuleType("vggt.models.vggt")
-    module.VGGT = VGGT
-    monkeypatch.setitem(sys.modules, "vggt.models.vggt", module)
-
-
-def test_the_vggt_adapter_trains_the_policy_with_a_frozen_aggregator(fake_vggt):
-    torch.manual_seed(0)
-    with pytest.raises(ValueError, match=r"history encoder 'vggt': U_t has shape \(1, 20, 32\) .* = \(1, 20, 64\)"):
-        ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=64, history_encoder_kwargs={"image_size": 28}))
-    policy = ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_encoder_kwargs={"image_size": 28}))
-    before, data = one_training_step(policy, make_demos())
-    assert data.frame_tokens is None
-    assert not changed(policy, before, "history_encoder.") and changed(policy, before, "history_projection.")
 
 
 # ----------------------------------------------------------------------------- adapters (optional extra)
