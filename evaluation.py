@@ -96,8 +96,9 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 # ----------------------------------------------------------------------------- closed loop
 def policy_obs(obs: dict, info: dict, instruction: str) -> dict:
     """The env observation plus what the policy API reads besides it: the task's instruction
-    and (for the oracle variant only) the true intent."""
-    return {**obs, "instruction": instruction, "intent": info["intent"]}
+    and (for the oracle variant only) the true intent, as the destination place the frame can
+    ground (``AliasedTableEnv.destination_id``; see ``train_toy.DemoBatches``)."""
+    return {**obs, "instruction": instruction, "intent": info["destination"]}
 
 
 @torch.no_grad()

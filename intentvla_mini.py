@@ -79,6 +79,7 @@ Tensor = torch.Tensor
 
 VARIANTS = ("frame", "raw_last", "raw_uniform", "memory", "intent", "oracle")
 RAW_VARIANTS = ("raw_last", "raw_uniform")
+HISTORY_VARIANTS = ("intent", "oracle")  # read h_t^K through g_phi and the gated fusion
 TOY_HISTORY_ENCODERS = ("vggt_mini", "cnn")  # every registered name: HISTORY_ENCODER_REGISTRY
 AUTOCAST_DTYPES = ("none", "bf16")
 WINDOW_RULES = ("last", "uniform", "stride", "current")
@@ -121,7 +122,7 @@ class IntentVLAConfig:
     instructions: tuple = TOY_INSTRUCTIONS
     """Instructions the word-level tokenizer is built from; the first is select_action's default."""
     num_intents: int = 4
-    """Number of intent ids the oracle variant can embed."""
+    """Number of intent ids the oracle variant can embed (the toys: destination place ids)."""
     # --- chunking
     chunk_size: int = 8
     """H: actions per predicted chunk (GR00T's LIBERO setting)."""
@@ -265,8 +266,8 @@ class IntentVLAConfig:
                           self.history_stride, self.history_include_current)
 
     def variant_window(self) -> "WindowSpec | None":
-        """The frames a variant reads besides o_t; None for frame, memory (a bank) and oracle."""
-        if self.variant == "intent":
+        """The frames a variant reads besides o_t; None for frame and memory (a bank)."""
+        if self.variant in HISTORY_VARIANTS:
             return self.encoder_window()
         if self.variant == "raw_last":
             return WindowSpec(self.raw_k, "last")
@@ -1007,9 +1008,13 @@ class FlowMatchingActionHead(nn.Module):
         self.norm_out, self.decoder = AdaLayerNorm(d), nn.Linear(d, cfg.action_dim)
 
     def forward(self, x: Tensor, s: Tensor, context: Tensor, context_mask: Tensor | None,
-                proprio: Tensor) -> Tensor:
-        """x (B,H,d_a) = X_s, s (B,), context (B,N,d), proprio (B,P) normalised -> v (B,H,d_a)."""
+                proprio: Tensor, condition: Tensor | None = None) -> Tensor:
+        """x (B,H,d_a) = X_s, s (B,), context (B,N,d), proprio (B,P) normalised -> v (B,H,d_a).
+        ``condition`` (B, d), if given, is added to the flow-time embedding that drives every
+        block's adaptive norm (the oracle's true intent)."""
         temb = self.time_embed(sinusoidal_embedding(1000 * s, context.shape[-1]))
+        if condition is not None:
+            temb = temb + condition
         h = self.action_encoder(x, s)
         if self.state_encoder is not None:
             h = torch.cat([self.state_encoder(proprio)[:, None], h], 1)
@@ -1082,11 +1087,11 @@ class IntentVLA(nn.Module):
         self.config = cfg
         window = cfg.variant_window()
         self.context_encoder = build_context_encoder(cfg, window.n_frames if cfg.variant in RAW_VARIANTS else 0)
-        self.history_encoder = build_history_encoder(cfg) if cfg.variant in ("intent", "memory") else None
+        self.history_encoder = build_history_encoder(cfg) if cfg.variant in HISTORY_VARIANTS + ("memory",) else None
         if cfg.variant == "memory" and not is_per_frame(self.history_encoder):
             raise bad_value("history_encoder", cfg.history_encoder, "one with per-frame tokens "
                             "(encode_frames, mix) for the memory variant, whose bank holds them")
-        if cfg.variant == "intent":
+        if cfg.variant in HISTORY_VARIANTS:
             self.history_projection = HistoryProjection(cfg.history_dim, cfg.d_model)
             self.fusion = GatedCrossAttentionFusion(cfg.d_model, cfg.n_heads, cfg.gate_init)
         if cfg.variant == "memory":
@@ -1131,15 +1136,20 @@ class IntentVLA(nn.Module):
             frame, raw_*:  C_t = F_t = q_psi(o_t, l)          (raw_*: past frames as image tokens)
             intent:        C_t = [F'_t ; e_t]                 (Eq. 7; F'_t alone without e_t)
             memory:        C_t = gated read of a memory bank by F_t
-            oracle:        C_t = [F_t ; embed(true intent)]
+            oracle:        C_t = [F'_t ; e_t ; embed(true intent)]: IntentVLA-mini's context plus
+                           the true intent, whose embedding also conditions the DiT's adaptive
+                           norms (``condition``): the ceiling of what a better history code
+                           could add
         """
         cfg = self.config
         raw = batch["history_images"] if cfg.variant in RAW_VARIANTS else None
         feats, mask = self.context_encoder(batch["image"], batch["instruction_ids"], batch["proprio"], raw)
-        if cfg.variant == "intent":
+        if cfg.variant in HISTORY_VARIANTS:
             u_tilde, e = self.history_projection(self.encode_history(batch))  # Eqs. 4-5
             feats = self.fusion(feats, u_tilde)  # Eq. 6: F'_t
-            return append_token(feats, mask, e if cfg.use_intent_token else None)  # Eq. 7
+            feats, mask = append_token(feats, mask, e if cfg.use_intent_token else None)  # Eq. 7
+            if cfg.variant == "intent":
+                return feats, mask
         if cfg.variant == "memory":
             bank = (batch["memory_tokens"], batch["memory_age"], batch["memory_mask"])
             return self.memory_reader(feats, *bank), mask
@@ -1147,16 +1157,24 @@ class IntentVLA(nn.Module):
             return append_token(feats, mask, self.intent_embedding(batch["intent"])[:, None])
         return feats, mask
 
+    def condition(self, batch: dict) -> Tensor | None:
+        """The oracle's true intent as a conditioning of every DiT block's adaptive norm (None for
+        the other variants). Why not a context token alone: the oracle is meant as a ceiling, and
+        a lone extra context token was ignored in training (its held-out loss stayed at
+        frame-only's); a conditioning of every block's norms cannot be skipped."""
+        return self.intent_embedding(batch["intent"]) if self.config.variant == "oracle" else None
+
     def forward(self, batch: dict) -> Tensor:
         """L_flow on one batch: X_s = (1 - s) eps + s tau, V_theta(X_s, s | C_t) against tau - eps."""
         context, mask = self.encode_context(batch)
-        proprio, actions = batch["proprio"], batch["actions"]
+        proprio, actions, cond = batch["proprio"], batch["actions"], self.condition(batch)
         repeats = self.config.flow_repeats
         if repeats > 1:  # StarVLA's repeated diffusion steps: more (eps, s) per context
             context, proprio, actions = (x.repeat_interleave(repeats, 0) for x in (context, proprio, actions))
             mask = None if mask is None else mask.repeat_interleave(repeats, 0)
+            cond = None if cond is None else cond.repeat_interleave(repeats, 0)
         noise, s = batch["flow_noise"], batch["flow_time"]
-        velocity = self.action_head(flow_interpolate(noise, actions, s), s, context, mask, proprio)
+        velocity = self.action_head(flow_interpolate(noise, actions, s), s, context, mask, proprio, cond)
         return flow_matching_loss(velocity.float(), actions, noise)
 
     @torch.no_grad()
@@ -1168,8 +1186,10 @@ class IntentVLA(nn.Module):
         b = context.shape[0]
         context, proprio = context.repeat_interleave(n, 0), batch["proprio"].repeat_interleave(n, 0)
         mask = None if mask is None else mask.repeat_interleave(n, 0)
+        cond = self.condition(batch)
+        cond = None if cond is None else cond.repeat_interleave(n, 0)
         x0 = torch.randn(b * n, cfg.chunk_size, cfg.action_dim, device=context.device)
-        velocity = lambda x, s: self.action_head(x, s, context, mask, proprio).float()  # noqa: E731
+        velocity = lambda x, s: self.action_head(x, s, context, mask, proprio, cond).float()  # noqa: E731
         return euler_sample(velocity, x0, cfg.num_inference_steps).view(b, n, cfg.chunk_size, cfg.action_dim)
 
 
@@ -1371,7 +1391,7 @@ class IntentVLAPolicy(nn.Module):
             out["actions"] = self.normalize_actions(self._vector(batch["actions"], "actions", (b, cfg.chunk_size, cfg.action_dim)))
         window = cfg.variant_window()
         k = window.n_frames if window is not None else 0
-        if cfg.variant == "intent" and "history_tokens" in batch:
+        if cfg.variant in HISTORY_VARIANTS and "history_tokens" in batch:
             trains_encoder = not cfg.freeze_history_encoder and torch.is_grad_enabled()
             if is_per_frame(self.model.history_encoder) and not trains_encoder:
                 out["history_tokens"] = self._vector(batch["history_tokens"], "history_tokens", (b, k, N_SPECIAL, cfg.history_dim))
@@ -1381,7 +1401,7 @@ class IntentVLAPolicy(nn.Module):
         elif window is not None:
             if "history_images" not in batch:
                 raise ValueError(f"variant={cfg.variant!r} needs batch['history_images']"
-                                 + (" or batch['history_tokens'] (cached)" if cfg.variant == "intent" else ""))
+                                 + (" or batch['history_tokens'] (cached)" if cfg.variant in HISTORY_VARIANTS else ""))
             frames = self.prepare_images(batch["history_images"], "history_images", lead_dims=2)
             if frames.shape[:2] != (b, k):
                 raise ValueError(f"history_images: got {tuple(frames.shape[:2])} frames; accepted: ({b}, {k})")
@@ -1510,7 +1530,7 @@ class IntentVLAPolicy(nn.Module):
                 frames = [frames[i] for i in torch.randperm(len(frames)).tolist()]
             elif ablation == "blank":
                 frames = [frame] * len(frames)
-            key = "history_tokens" if cfg.variant == "intent" and "tokens" in frame else "history_images"
+            key = "history_tokens" if cfg.variant in HISTORY_VARIANTS and "tokens" in frame else "history_images"
             batch[key] = torch.stack([f["tokens" if key == "history_tokens" else "image"] for f in frames])[None]
         if cfg.variant == "memory":
             tokens, age, empty = self._bank.read(t, frame["tokens"])

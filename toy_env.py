@@ -70,7 +70,7 @@ REST_TOL = PLACE_HALF  # a released object rests on a place if its centre lies o
 DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
 CENTRE_RADIUS = 0.4 * MAX_SPEED  # OppositeGrid: 4-way alias here (carries hit the centre exactly)
 DEFAULT_IMAGE_SIZE = 48
-DEMO_FORMAT_VERSION = 3
+DEMO_FORMAT_VERSION = 4
 # The expert leaves an object it released on the far place there for this many steps (the
 # release counts) before it grasps it again. With a one-step release the policy had to emit a
 # one-step "open" pulse between two "closed" stretches: flow-matching samples often skipped
@@ -429,11 +429,21 @@ class AliasedTableEnv(gym.Env):
         m = self._alias_count()
         return {
             "intent": int(self.current_intent()),
+            "destination": int(self.destination_id()),
             "num_intents": int(m),
             "ambiguous": bool(m > 1),
             "phase": int(self._phase()),
             "is_success": bool(self._is_success()),
         }
+
+    def destination_id(self) -> int:
+        """Where the object must go next, as an index into the places sorted by (x, y) (the order
+        ``geometry`` uses). Unlike ``intent`` (out / back on a back-and-forth task, relative to an
+        episode start the frame does not show), this id names a place the frame does show: the
+        oracle variant is given it (the true intent, grounded in the frame)."""
+        order = np.lexsort((self.places[:, 1], self.places[:, 0]))
+        dest = self.intent_destinations()[self.current_intent()]
+        return int(np.flatnonzero(np.all(self.places[order] == dest, axis=1))[0])
 
     def geometry(self) -> np.ndarray:
         """(13,) float32, a function of the frame alone, for geometry pretraining: agent xy,
@@ -673,6 +683,7 @@ DEMO_ARRAYS = {  # name -> (dtype, trailing shape given image size s)
     "episode": (np.int32, lambda s: ()),
     "step": (np.int32, lambda s: ()),
     "intent": (np.int8, lambda s: ()),
+    "destination": (np.int8, lambda s: ()),
     "ambiguous": (np.bool_, lambda s: ()),
     "num_intents": (np.int8, lambda s: ()),
     "phase": (np.int8, lambda s: ()),
@@ -697,6 +708,7 @@ class Demos:
     episode: np.ndarray
     step: np.ndarray
     intent: np.ndarray
+    destination: np.ndarray
     ambiguous: np.ndarray
     num_intents: np.ndarray
     phase: np.ndarray
@@ -850,7 +862,7 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
             cols["actions"].append(rec["action"])
             cols["episode"].append(kept)
             cols["step"].append(t)
-            for k in ("intent", "ambiguous", "num_intents", "phase"):
+            for k in ("intent", "destination", "ambiguous", "num_intents", "phase"):
                 cols[k].append(rec["info"][k])
             cols["geometry"].append(rec["geometry"])
         kept += 1

@@ -290,6 +290,10 @@ def concat_demos(demos: dict[str, toy_env.Demos]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
+def _has(table, key: str) -> bool:
+    return key in table if isinstance(table, dict) else hasattr(table, key)
+
+
 class DemoBatches:
     """Demo tables (one per task) as the batches ``IntentVLAPolicy.compute_loss`` takes.
 
@@ -302,7 +306,9 @@ class DemoBatches:
         batch = data.sample(generator)      # image, proprio, actions (B,H,d_a), instruction_ids,
                                             # intent, and the variant's history inputs
         held = data.held_out()
-    A table is a ``toy_env.Demos`` or a dict with its arrays and "instruction".
+    A table is a ``toy_env.Demos`` or a dict with its arrays and "instruction". The oracle's
+    "intent" column is the table's "destination" where it has one (the toy demos: the place the
+    object goes next, which the frame can ground), else its "intent".
     """
 
     def __init__(self, policy: ivm.IntentVLAPolicy, tables: list, batch_size: int):
@@ -328,7 +334,8 @@ class DemoBatches:
             cols["images"].append(images)
             cols["proprio"].append(ivm.check_finite(d["proprio"], "demos['proprio']", (n, cfg.proprio_dim)))
             cols["actions"].append(ivm.check_finite(d["actions"], "demos['actions']", (n, cfg.action_dim)))
-            cols["intent"].append(torch.as_tensor(np.asarray(d["intent"]), dtype=torch.long))
+            oracle_ids = d["destination"] if _has(d, "destination") else d["intent"]
+            cols["intent"].append(torch.as_tensor(np.asarray(oracle_ids), dtype=torch.long))
             cols["instruction_ids"].append(policy.tokenize([instruction]).expand(n, -1))
             cols["episode"].append(episode + episodes)
             cols["step"].append(np.asarray(d["step"]).reshape(-1))
@@ -363,7 +370,7 @@ class DemoBatches:
                  "instruction_ids": self.instruction_ids[rows], "intent": self.intent[rows]}
         if self.hist_idx is not None:  # h_t^K, by the window rule
             window = self.hist_idx[rows]
-            if self.config.variant == "intent" and self.frame_tokens is not None:
+            if self.config.variant in ivm.HISTORY_VARIANTS and self.frame_tokens is not None:
                 batch["history_tokens"] = self.frame_tokens[window]
             else:
                 batch["history_images"] = self.images[window]
@@ -641,7 +648,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                     log["loss"].append(loss.item())
                     log["held_out_loss"].append(held_out_loss(policy, held) if rank == 0 else float("nan"))
                     log["lr"].append(opt.param_groups[0]["lr"])
-                    if variant == "intent":
+                    if variant in ivm.HISTORY_VARIANTS:
                         log["gate"].append(torch.sigmoid(policy.model.fusion.alpha).item())
                     ckpt.save(policy, opt, gen, step, log)
                 if bar is not None and (step % 10 == 0 or step == cfg.steps):

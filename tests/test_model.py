@@ -155,7 +155,7 @@ def test_shapes_every_variant(variant):
     context, mask = policy.model.encode_context(policy.model_batch(batch))
     per_frame = 4 + 3  # (16 / 8)^2 patch tokens + 3 keypoint tokens
     n_ctx = per_frame * (1 + (2 if variant in ivm.RAW_VARIANTS else 0)) + len(INSTR.split()) + 1
-    n_ctx += 1 if variant in ("intent", "oracle") else 0
+    n_ctx += {"intent": 1, "oracle": 2}.get(variant, 0)  # e_t; the oracle's intent token too
     assert context.shape == (6, n_ctx, 32) and mask is None
     loss = policy.compute_loss(batch)
     assert loss.dim() == 0 and torch.isfinite(loss)
@@ -525,3 +525,21 @@ def test_context_pretraining_teaches_a_frozen_encoder_and_keeps_it_frozen():
     after = list(policy.model.context_encoder.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(after, before))
     assert not any(p.requires_grad for p in after)
+
+
+def test_the_oracle_reads_history_and_is_conditioned_on_the_true_intent():
+    """The oracle is IntentVLA-mini plus the true intent: it has the history pathway, and its
+    intent reaches every DiT block through the adaptive norms, so the id alone changes the flow
+    field even with the extra context token's attention removed."""
+    policy, data, _ = build("oracle")
+    assert policy.model.history_encoder is not None and policy.model.fusion is not None
+    inputs = policy.model_batch(data.batch(torch.arange(4)))
+    with torch.no_grad():
+        for p in policy.model.action_head.parameters():  # leave the zero-initialised AdaLN
+            p.add_(0.05 * torch.randn_like(p))
+        context, mask = policy.model.encode_context(inputs)
+        x, s = torch.randn(4, 4, 3), torch.full((4,), 0.5)
+        cond = policy.model.condition(inputs)
+        v = policy.model.action_head(x, s, context, mask, inputs["proprio"], cond)
+        other = policy.model.condition({**inputs, "intent": 1 - inputs["intent"]})
+        assert not torch.allclose(v, policy.model.action_head(x, s, context, mask, inputs["proprio"], other))

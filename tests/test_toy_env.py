@@ -383,3 +383,24 @@ def test_expert_pauses_on_the_far_pad_and_geometry_shows_the_gripper():
     for r in records:
         assert r["geometry"].shape == (toy_env.GEOMETRY_DIM,)
         assert r["geometry"][12] == r["obs"]["proprio"][2]
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_destination_id_names_the_visible_place_the_intent_heads_for(task_id):
+    """info["destination"] indexes the places sorted by (x, y) (the order the frame and the
+    geometry target show), so the oracle's intent is grounded in the frame; info["intent"] on a
+    back-and-forth task is relative to a start the frame does not show."""
+    env = toy_env.make_env(task_id)
+    _, info = env.reset(seed=4)
+    u = env.unwrapped
+    order = np.lexsort((u.places[:, 1], u.places[:, 0]))
+    seen = set()
+    for _ in range(toy_env.TASKS[task_id].max_episode_steps):
+        dest = u.intent_destinations()[info["intent"]]
+        np.testing.assert_array_equal(u.places[order][info["destination"]], dest)
+        seen.add((info["intent"], info["destination"]))
+        _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
+        if terminated or truncated:
+            break
+    if toy_env.TASKS[task_id].family == "back_and_forth":
+        assert len(seen) == 2  # out and back head for the two places
