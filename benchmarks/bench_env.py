@@ -4,8 +4,8 @@
 
 Prints, per task, the median over 5 repeats of env steps/s for one env on one core (random
 actions, the 48 px observation rendered every step) and the wall time to collect 200 expert
-demos. Targets (issue "Foundation and the aliased 2D toy tasks"): >= 2,000 steps/s and
-<= 30 s for 200 demos. This is a benchmark, not a test: run it on a quiet machine.
+demos. Targets: >= 2,000 steps/s and <= 30 s for 200 demos. This is a benchmark, not a
+test: run it on a quiet machine.
 """
 import argparse
 import os
