@@ -691,6 +691,10 @@ DEMO_ARRAYS = {  # name -> (dtype, trailing shape given image size s)
 }
 
 
+class OutdatedDemos(ValueError):
+    """A demo file of another format version (made by other code): collected again, silently."""
+
+
 @dataclasses.dataclass
 class Demos:
     """Expert demonstrations of one task, one row per (episode, step): the observation before
@@ -748,7 +752,7 @@ class Demos:
             raise ValueError(f"{path}: not a demo file, or a damaged one ({err})") from err
         version = int(data.get("format_version", -1))
         if version != DEMO_FORMAT_VERSION:
-            raise ValueError(f"{path}: demo format version {version}; accepted: "
+            raise OutdatedDemos(f"{path}: demo format version {version}; accepted: "
                              f"{DEMO_FORMAT_VERSION} (collect the demos again)")
         missing = [k for k in ("task_id", "instruction", "image_size", "seed", "cache_key",
                                *DEMO_ARRAYS) if k not in data]
@@ -845,8 +849,10 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
     if path is not None and os.path.exists(path):
         try:
             demos = Demos.load(path)
-        except ValueError as err:  # an old or broken cache file is made again
-            warnings.warn(f"demo cache damaged or outdated, collecting the demos again: {err}")
+        except OutdatedDemos:  # another format: made again, as for other code (the cache key)
+            demos = None
+        except ValueError as err:  # a broken cache file is made again, and said so
+            warnings.warn(f"demo cache damaged, collecting the demos again: {err}")
             demos = None
         if demos is not None and demos.cache_key == key:
             return demos
