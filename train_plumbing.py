@@ -53,15 +53,21 @@ def record_mismatch(folder: str, settings: dict, require_finished: bool = True) 
     record = read_json(path)
     if not isinstance(record, dict) or not isinstance(record.get("settings"), dict):
         raise ValueError(f"{path}: not a run record; accepted: a JSON object with 'settings' and 'finished'")
-    saved, now = record["settings"], settings
-    saved, now = _flat(saved), _flat(now)
-    changed = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)}
+    changed = settings_diff(record["settings"], settings)
     if changed:
         return (f"{folder} was made with other settings (stored, wanted): {changed}; accepted: the same "
                 "settings, or another --out")
     if require_finished and not record.get("finished"):
         return f"{folder} holds an unfinished run (run it to the end, or continue it with --resume)"
     return ""
+
+
+def settings_diff(saved: dict, now: dict) -> dict:
+    """{setting: (saved, now)} for every setting of ``now`` that ``saved`` holds otherwise; the
+    model's fields are compared one by one (as model.<field>), so a diff names the field. The
+    one comparison behind the run record, --resume and the notebooks' stored runs."""
+    saved, now = _flat(saved), _flat(now)
+    return {k: (saved.get(k), v) for k, v in now.items() if saved.get(k) != v}
 
 
 def _flat(settings: dict) -> dict:
@@ -114,7 +120,7 @@ class Checkpoint:
         if not isinstance(step, int) or not 0 <= step <= self.max_step:
             raise ValueError(f"{self.path}: step {step}; accepted: 0 <= step <= {self.max_step} (--steps)")
         saved = json.loads(ckpt.get("train_config", "{}"))
-        changed = {k: (saved.get(k), v) for k, v in self.settings.items() if saved.get(k) != v}
+        changed = settings_diff(saved, self.settings)
         if changed:
             raise ValueError(f"{self.path}: --resume with other training settings (saved, now): "
                              f"{changed}; accepted: the settings it was made with")

@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import evaluation  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
+import train_plumbing  # noqa: E402
 import train_toy as tt  # noqa: E402
 from evaluation import intent_distribution, p_switch, p_switch_theory  # noqa: E402
 from run_utils import read_json, seed_everything  # noqa: E402
@@ -160,9 +161,7 @@ def stored_run_mismatch(cfg: TrainConfig) -> str:
     for r in records:
         if r.get("code_version") != tt.code_version():
             return f"{path}: made by other task or model code (code_version {r.get('code_version')})"
-        saved = dict(r.get("config", {}).get("train", {}))
-        saved["model"] = {k: v for k, v in saved.get("model", {}).items() if k not in ("variant", "device")}
-        changed = {k: (saved.get(k), v) for k, v in fields.items() if saved.get(k) != v}
+        changed = train_plumbing.settings_diff(r.get("config", {}).get("train", {}), fields)
         if changed:
             return f"{path}: made with other settings (stored, wanted): {changed}"
         model = json.loads(json.dumps(cfg.model_config(r["policy"]).to_dict()))
