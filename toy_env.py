@@ -102,6 +102,14 @@ class TaskSpec:
     num_intents: int  # M: the most continuations one frame can alias
     phases: tuple[str, ...]  # names of info["phase"] values
     max_episode_steps: int  # 1.5 x the longest of 200 expert episodes (see STEP_LIMIT_NOTE)
+    benchmark_cue_lag: int  # the cue lag AliasBench-mini measures this task at (see CUE_LAG_NOTE)
+    holds: int  # stretches per expert episode that hide the cue (each lasts cue_lag steps)
+
+    def step_limit(self, cue_lag: int = 1) -> int:
+        """The step limit at ``cue_lag``: each of the ``holds`` stretches lengthens every
+        expert episode by exactly cue_lag - 1 steps, so the limit grows by 1.5 x that (the
+        same 1.5 x the longest expert episode as at cue lag 1)."""
+        return self.max_episode_steps + math.ceil(1.5 * self.holds * (check_cue_lag(cue_lag) - 1))
 
 
 TASKS: dict[str, TaskSpec] = {}
@@ -113,6 +121,27 @@ random walk in 13-58% of episodes; with 1.5 x the longest expert episode it fini
 TASKS order), while the expert needs at most 2/3 of the limit."""
 
 
+CUE_LAG_NOTE = """The cue lag L of a task is how many steps separate the last frame that
+reveals the intent from the aliased decision that needs it: at that decision (step t) the L
+frames t-L+1 .. t are the same for every intent (same pixels, same proprio), and frame t-L is
+the newest one that tells them apart. A history window must reach back L steps (last-K needs
+K >= L). The lag is realised by a stationary stretch of L frames, not by hiding anything: the
+expert holds the carried object still at a staging point on the aliased line (back-and-forth,
+crossing-path), waits at home after the flash (PickFlashedBlock) or holds the block at the
+scanner after the label has gone (InspectLabelAndPlace), then goes on. Cue lag 1 (the default)
+is no stretch at all: one previous frame resolves the decision, and the four original tasks
+behave exactly as they did before the option existed."""
+
+
+def check_cue_lag(cue_lag) -> int:
+    """``cue_lag`` as an int (None -> 1, no hold), or a ``ValueError`` naming the value."""
+    if cue_lag is None:
+        return 1
+    if isinstance(cue_lag, bool) or not isinstance(cue_lag, (int, np.integer)) or not 1 <= cue_lag <= 100:
+        raise ValueError(f"cue_lag={cue_lag!r}; accepted: None or an int in [1, 100] (1 = no hold)")
+    return int(cue_lag)
+
+
 def _register_spec(spec: TaskSpec) -> None:
     TASKS[f"{NAMESPACE}/{spec.name}-v0"] = spec
 
@@ -120,17 +149,19 @@ def _register_spec(spec: TaskSpec) -> None:
 _register_spec(TaskSpec(
     "MoveBlockOutAndBack", "back_and_forth",
     "move the block to the other pad and then bring it back", 2,
-    ("reach", "carry_out", "at_far_pad", "carry_back"), 102))
+    ("reach", "carry_out", "at_far_pad", "carry_back"), 102, benchmark_cue_lag=8, holds=2))
 _register_spec(TaskSpec(
     "CookAndReturn", "back_and_forth",
     "cook the item on the other pad and then bring it back", 2,
-    ("reach", "carry_to_skillet", "on_skillet", "carry_to_plate"), 110))
+    ("reach", "carry_to_skillet", "on_skillet", "carry_to_plate"), 110, benchmark_cue_lag=8,
+    holds=2))
 _register_spec(TaskSpec(
     "MoveBlockToOtherGrid", "crossing_path",
-    "move the block to the other grid", 2, ("reach", "carry"), 70))
+    "move the block to the other grid", 2, ("reach", "carry"), 70, benchmark_cue_lag=8, holds=1))
 _register_spec(TaskSpec(
     "MoveBlockToOppositeGrid", "crossing_path",
-    "move the block to the opposite grid", 4, ("reach", "carry"), 75))
+    "move the block to the opposite grid", 4, ("reach", "carry"), 75, benchmark_cue_lag=20,
+    holds=1))
 
 FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
 
@@ -242,15 +273,20 @@ class AliasedTableEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_DT))}
     spec_name: str = ""
     place_style = "pad"
+    intent_option: str | None = None  # the reset option that fixes the intent in a layout
 
     def __init__(self, render_mode: str | None = None, image_size: int = DEFAULT_IMAGE_SIZE,
-                 render_size: int = 256):
+                 render_size: int = 256, cue_lag: int | None = None):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}; accepted: None or 'rgb_array'")
         for name, value in (("image_size", image_size), ("render_size", render_size)):
             if not isinstance(value, (int, np.integer)) or not 16 <= value <= 1024:
                 raise ValueError(f"{name}={value!r}; accepted: an int in [16, 1024]")
         self.task = TASKS[f"{NAMESPACE}/{self.spec_name}-v0"]
+        self.cue_lag = check_cue_lag(cue_lag)  # see CUE_LAG_NOTE
+        # The env truncates by itself (it is registered without a TimeLimit), so that
+        # gymnasium.make(id, cue_lag=L) gets the step limit of that lag.
+        self.max_episode_steps = self.task.step_limit(self.cue_lag)
         self.render_mode = render_mode
         self.image_size = int(image_size)
         self.render_size = int(render_size)
@@ -273,9 +309,10 @@ class AliasedTableEnv(gym.Env):
         rng = self.np_random
         self.places, start = self._sample_layout(rng)
         if options and "start_place" in options:
-            if self.task.family != "crossing_path":
+            if self.intent_option != "start_place":
+                takers = [n for n, c in ENV_CLASSES.items() if c.intent_option == "start_place"]
                 raise ValueError(f"options['start_place'] on {self.spec_name}; accepted only by "
-                                 "crossing-path tasks (back-and-forth ones always start on A)")
+                                 f"the tasks whose intent is their start place: {takers}")
             k = options["start_place"]
             if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(self.places):
                 raise ValueError(f"start_place={k!r}; accepted: an integer 0..{len(self.places) - 1}")
@@ -286,6 +323,8 @@ class AliasedTableEnv(gym.Env):
         self.gripper_closed = False
         self.elapsed = 0
         self.rested_on = np.zeros(len(self.places), dtype=np.int64)  # consecutive rest steps
+        self.hold_steps = 0  # frames so far of the stretch that hides the cue (CUE_LAG_NOTE)
+        self.hold_done = False  # that stretch has lasted cue_lag frames: the expert goes on
         self._backgrounds = {}
         self._init_progress()
         return self._observation(), self._info()
@@ -340,8 +379,10 @@ class AliasedTableEnv(gym.Env):
         self.elapsed += 1
         self._update_rest()
         self._update_progress()
+        self._update_hold()
         success = self._is_success()
-        return self._observation(), float(success), bool(success), False, self._info()
+        truncated = not success and self.elapsed >= self.max_episode_steps
+        return self._observation(), float(success), bool(success), truncated, self._info()
 
     def _set_gripper(self, close: bool) -> None:
         """Open or close. A closed gripper that holds nothing grasps the object as soon as the
@@ -373,6 +414,44 @@ class AliasedTableEnv(gym.Env):
                 self.rested_on[k] += 1
             else:
                 self.rested_on[k] = 0
+
+    def _update_hold(self) -> None:
+        """Count the frames of the stretch that hides the cue; once it has lasted cue_lag
+        frames the decision that needs the cue is due (the expert goes on). A carry's hold
+        starts afresh when the object is released (a dropped and regrasped object is held
+        at the staging point again)."""
+        if self._in_hold():
+            self.hold_steps += 1
+            self.hold_done = self.hold_done or self.hold_steps >= self.cue_lag
+        else:
+            self.hold_steps = 0
+        if self._hold_resets_on_release and not self.holding:
+            self.hold_done = False
+
+    _hold_resets_on_release = True
+
+    def _in_hold(self) -> bool:
+        """Whether the current frame belongs to the stretch that hides the cue: here, the
+        object held at the staging point of the current carry."""
+        stage = self.staging_point()
+        return (self.holding and not self.hold_done and stage is not None
+                and np.hypot(*(np.array(self.agent.position) - stage)) < AT_TOL)
+
+    def staging_point(self) -> np.ndarray | None:
+        """Where on the aliased carry line the expert holds the object for the cue lag: the
+        position nearest the midpoint of the carry that both directions visit exactly."""
+        return None
+
+    def expert_hold(self) -> np.ndarray | None:
+        """Where the expert must stay now to make the cue lag (None: no hold due). With
+        cue lag 1 there is never a hold, so the expert is the one of the original tasks."""
+        if self.cue_lag > 1 and self.holding and not self.hold_done:
+            return self.staging_point()
+        return None
+
+    def next_destination(self) -> np.ndarray:
+        """The visible place the object must go to next (what ``info['destination']`` names)."""
+        return self.intent_destinations()[self.current_intent()]
 
     # --- task hooks (overridden) ----------------------------------------------------------
     def _sample_layout(self, rng: np.random.Generator) -> tuple[np.ndarray, int]:
@@ -442,7 +521,7 @@ class AliasedTableEnv(gym.Env):
         episode start the frame does not show), this id names a place the frame does show: the
         oracle variant is given it (the true intent, grounded in the frame)."""
         order = np.lexsort((self.places[:, 1], self.places[:, 0]))
-        dest = self.intent_destinations()[self.current_intent()]
+        dest = self.next_destination()
         return int(np.flatnonzero(np.all(self.places[order] == dest, axis=1))[0])
 
     def geometry(self) -> np.ndarray:
@@ -523,6 +602,14 @@ def _two_places(rng: np.random.Generator) -> np.ndarray:
             return np.stack([a, b])
 
 
+def _line_midpoint(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The expert position nearest the middle of the carry a <-> b. The carry is a whole
+    number n of MAX_SPEED steps long, so the point n // 2 steps from a is also n - n // 2 steps
+    from b: carries in both directions pass it, and a hold there looks the same either way."""
+    n = int(round(np.hypot(*(b - a)) / MAX_SPEED))
+    return a + (b - a) * ((n // 2) / n)
+
+
 class _BackAndForthEnv(AliasedTableEnv):
     """Carry the object from place 0 (A) to place 1 (B), release it there, bring it back.
 
@@ -533,6 +620,9 @@ class _BackAndForthEnv(AliasedTableEnv):
 
     def _sample_layout(self, rng):
         return _two_places(rng), 0
+
+    def staging_point(self):
+        return _line_midpoint(self.places[0], self.places[1])
 
     def _init_progress(self):
         self.done_far = False  # the object has rested on B long enough
@@ -588,6 +678,7 @@ class MoveBlockToOtherGridEnv(AliasedTableEnv):
 
     spec_name = "MoveBlockToOtherGrid"
     place_style = "grid"
+    intent_option = "start_place"
 
     def _sample_layout(self, rng):
         p = _two_places(rng)
@@ -596,6 +687,9 @@ class MoveBlockToOtherGridEnv(AliasedTableEnv):
 
     def destination_place(self) -> int:
         return 1 - self.start_place
+
+    def staging_point(self):
+        return _line_midpoint(self.places[0], self.places[1])
 
     def current_intent(self):
         return self.destination_place()
@@ -630,6 +724,9 @@ class MoveBlockToOppositeGridEnv(MoveBlockToOtherGridEnv):
     def destination_place(self):
         return 3 - self.start_place
 
+    def staging_point(self):
+        return self.centre  # every carry passes it exactly; the alias is 4-way there
+
     def _alias_count(self):
         if not self.holding:
             return 1
@@ -641,12 +738,24 @@ ENV_CLASSES = {cls.spec_name: cls for cls in (MoveBlockOutAndBackEnv, CookAndRet
                                               MoveBlockToOtherGridEnv, MoveBlockToOppositeGridEnv)}
 for _env_id, _spec in TASKS.items():
     if _env_id not in gym.registry:
-        gym.register(id=_env_id, entry_point=f"{__name__}:{ENV_CLASSES[_spec.name].__name__}",
-                     max_episode_steps=_spec.max_episode_steps)
+        # No TimeLimit wrapper: the env truncates at TaskSpec.step_limit(cue_lag) itself.
+        gym.register(id=_env_id, entry_point=f"{__name__}:{ENV_CLASSES[_spec.name].__name__}")
+
+
+def intent_options(task: str) -> list[dict | None]:
+    """Reset options that, with one seed (one layout), give every intent of the task once:
+    ``[None]`` where one episode holds them all (back-and-forth: out and back), else one
+    ``{option: k}`` per intent (crossing-path: the start place). Aliasing tests and the
+    window-coverage benchmark compare the episodes of one layout."""
+    cls = ENV_CLASSES[TASKS[resolve_task(task)].name]
+    if cls.intent_option is None:
+        return [None]
+    return [{cls.intent_option: k} for k in range(TASKS[resolve_task(task)].num_intents)]
 
 
 def make_env(task: str, **kwargs) -> gym.Env:
-    """``gymnasium.make`` for a task given by full id or bare name."""
+    """``gymnasium.make`` for a task given by full id or bare name; keyword arguments go to the
+    env (``image_size``, ``render_mode``, ``render_size``, ``cue_lag``)."""
     return gym.make(resolve_task(task), **kwargs)
 
 
@@ -662,10 +771,13 @@ def expert_action(env: gym.Env) -> np.ndarray:
     e: AliasedTableEnv = env.unwrapped
     if e._space is None:
         raise RuntimeError("expert_action: call env.reset() first (the episode has no state yet)")
+    hold = e.expert_hold()
+    if hold is not None:  # the stretch that makes the cue lag: stay (or go) there
+        return np.array([hold[0], hold[1], 1.0 if e.holding else -1.0], np.float32)
     agent = np.array(e.agent.position)
     obj = np.array(e.obj.position)
     if e.holding:
-        dest = e.intent_destinations()[e.current_intent()]
+        dest = e.next_destination()
         if np.hypot(*(agent - dest)) < AT_TOL:
             return np.array([dest[0], dest[1], -1.0], np.float32)  # arrived: release
         return np.array([dest[0], dest[1], 1.0], np.float32)
@@ -802,7 +914,7 @@ def perturbed_action(action: np.ndarray, rng: np.random.Generator) -> np.ndarray
 
 def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZE,
                        render_size: int | None = None, options: dict | None = None,
-                       perturb: float = 0.0):
+                       perturb: float = 0.0, cue_lag: int | None = None):
     """Roll out the expert once. Returns (list of per-step records, success). Each record
     holds the observation before the step, the expert's action, the info before the step,
     the geometry vector and, if ``render_size`` is given, a larger rendered frame. With
@@ -810,7 +922,7 @@ def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZ
     (its own random stream, seeded by ``seed``)."""
     if not 0.0 <= perturb < 1.0:
         raise ValueError(f"perturb={perturb}; accepted: 0 <= perturb < 1")
-    kwargs = {"image_size": image_size}
+    kwargs = {"image_size": image_size, "cue_lag": cue_lag}
     if render_size:
         kwargs.update(render_mode="rgb_array", render_size=render_size)
     env = make_env(task, **kwargs)
@@ -835,7 +947,8 @@ def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZ
 
 
 def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
-                  image_size: int = DEFAULT_IMAGE_SIZE, path=None, perturb: float = 0.0) -> Demos:
+                  image_size: int = DEFAULT_IMAGE_SIZE, path=None, perturb: float = 0.0,
+                  cue_lag: int | None = None) -> Demos:
     """Roll out the expert on ``n_episodes`` seeded episodes (seeds from ``episode_seeds``),
     executing a ``perturbed_action`` with probability ``perturb`` per step (0: clean demos).
 
@@ -845,7 +958,8 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
     task_id = resolve_task(task_id)
     if not 1 <= n_episodes < 10**6:
         raise ValueError(f"n_episodes={n_episodes}; accepted: 1 <= n_episodes < 1000000")
-    key = f"{task_id}|{n_episodes}|{seed}|{image_size}|{perturb}|{_source_hash()}"
+    cue_lag = check_cue_lag(cue_lag)
+    key = f"{task_id}|{n_episodes}|{seed}|{image_size}|{perturb}|lag{cue_lag}|{_source_hash()}"
     if path is not None and os.path.exists(path):
         try:
             demos = Demos.load(path)
@@ -859,7 +973,8 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
     cols: dict[str, list] = {k: [] for k in DEMO_ARRAYS}
     kept = 0
     for ep_seed in episode_seeds(seed, n_episodes):
-        records, success = run_expert_episode(task_id, ep_seed, image_size, perturb=perturb)
+        records, success = run_expert_episode(task_id, ep_seed, image_size, perturb=perturb,
+                                              cue_lag=cue_lag)
         if not success:
             continue
         for t, rec in enumerate(records):

@@ -36,7 +36,7 @@ def test_check_env_passes_without_warnings(task_id):
 @pytest.mark.parametrize("task_id", TASK_IDS)
 def test_registered_with_step_limit_and_info_keys(task_id):
     env = gym.make(task_id)
-    assert env.spec.max_episode_steps == toy_env.TASKS[task_id].max_episode_steps
+    assert env.unwrapped.max_episode_steps == toy_env.TASKS[task_id].max_episode_steps
     obs, info = env.reset(seed=1)
     for _ in range(3):
         for key in ("intent", "num_intents", "ambiguous", "phase", "is_success"):
@@ -150,7 +150,7 @@ def test_cook_dwell_frames_are_identical_and_marked():
 
 def test_start_place_only_for_crossing_tasks():
     env = toy_env.make_env("MoveBlockOutAndBack")
-    with pytest.raises(ValueError, match="start_place.*only by crossing-path tasks"):
+    with pytest.raises(ValueError, match="start_place.*only by the tasks whose intent is their start"):
         env.reset(seed=0, options={"start_place": 1})
 
 
@@ -396,8 +396,7 @@ def test_destination_id_names_the_visible_place_the_intent_heads_for(task_id):
     order = np.lexsort((u.places[:, 1], u.places[:, 0]))
     seen = set()
     for _ in range(toy_env.TASKS[task_id].max_episode_steps):
-        dest = u.intent_destinations()[info["intent"]]
-        np.testing.assert_array_equal(u.places[order][info["destination"]], dest)
+        np.testing.assert_array_equal(u.places[order][info["destination"]], u.next_destination())
         seen.add((info["intent"], info["destination"]))
         _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
         if terminated or truncated:
