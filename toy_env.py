@@ -70,6 +70,9 @@ REST_TOL = PLACE_HALF  # a released object rests on a place if its centre lies o
 DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
 CENTRE_RADIUS = 0.4 * MAX_SPEED  # OppositeGrid: 4-way alias here (carries hit the centre exactly)
 DEFAULT_IMAGE_SIZE = 48
+CUE_START = 1  # multi-goal tasks: the first frame of the transient cue (frame 0 shows none)
+FLASH_STEPS = 2  # PickFlashedBlock: frames the marker shows (fewer than a stride of 4)
+LABEL_STEPS = 3  # InspectLabelAndPlace: frames the label shows
 DEMO_FORMAT_VERSION = 4
 # The expert leaves an object it released on the far place there for this many steps (the
 # release counts) before it grasps it again. With a one-step release the policy had to emit a
@@ -90,6 +93,7 @@ PLACE_EDGE_RGB = np.array([50, 90, 170], np.float32)
 OBJECT_RGB = np.array([212, 38, 38], np.float32)
 AGENT_OPEN_RGB = np.array([30, 170, 60], np.float32)
 AGENT_CLOSED_RGB = np.array([120, 30, 170], np.float32)
+CUE_RGB = np.array([250, 200, 20], np.float32)  # the transient cue (flash marker, label)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,6 +166,15 @@ _register_spec(TaskSpec(
     "MoveBlockToOppositeGrid", "crossing_path",
     "move the block to the opposite grid", 4, ("reach", "carry"), 75, benchmark_cue_lag=20,
     holds=1))
+
+_register_spec(TaskSpec(
+    "PickFlashedBlock", "multi_goal",
+    "put the flashed block on the empty pad", 3, ("before_cue", "cue", "wait", "act"), 47,
+    benchmark_cue_lag=12, holds=1))
+_register_spec(TaskSpec(
+    "InspectLabelAndPlace", "multi_goal",
+    "read the label and put the block on the matching pad", 2,
+    ("before_cue", "cue", "wait", "act"), 23, benchmark_cue_lag=6, holds=1))
 
 FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
 
@@ -274,6 +287,7 @@ class AliasedTableEnv(gym.Env):
     spec_name: str = ""
     place_style = "pad"
     intent_option: str | None = None  # the reset option that fixes the intent in a layout
+    grasp_while_holding = False  # the expert closes the gripper during its cue-lag hold
 
     def __init__(self, render_mode: str | None = None, image_size: int = DEFAULT_IMAGE_SIZE,
                  render_size: int = 256, cue_lag: int | None = None):
@@ -318,7 +332,7 @@ class AliasedTableEnv(gym.Env):
                 raise ValueError(f"start_place={k!r}; accepted: an integer 0..{len(self.places) - 1}")
             start = int(k)
         self.start_place = start
-        agent_xy = rng.uniform(-AGENT_LIMIT, AGENT_LIMIT, size=2)
+        agent_xy = self._agent_start(rng)
         self._build_space(agent_xy, self.places[start])
         self.gripper_closed = False
         self.elapsed = 0
@@ -328,6 +342,10 @@ class AliasedTableEnv(gym.Env):
         self._backgrounds = {}
         self._init_progress()
         return self._observation(), self._info()
+
+    def _agent_start(self, rng: np.random.Generator) -> np.ndarray:
+        """Where the gripper starts: anywhere on the table (multi-goal tasks: a fixed pose)."""
+        return rng.uniform(-AGENT_LIMIT, AGENT_LIMIT, size=2)
 
     def _build_space(self, agent_xy: np.ndarray, object_xy: np.ndarray) -> None:
         space = pymunk.Space()
@@ -449,6 +467,10 @@ class AliasedTableEnv(gym.Env):
             return self.staging_point()
         return None
 
+    def cue_visible(self) -> bool:
+        """Whether a transient cue shows in the current frame (multi-goal tasks only)."""
+        return False
+
     def next_destination(self) -> np.ndarray:
         """The visible place the object must go to next (what ``info['destination']`` names)."""
         return self.intent_destinations()[self.current_intent()]
@@ -491,13 +513,21 @@ class AliasedTableEnv(gym.Env):
     def _frame(self, size: int) -> np.ndarray:
         if size not in self._backgrounds:
             self._backgrounds[size] = draw_background(size, self.places, self.place_style)
+            self._draw_fixtures(self._backgrounds[size])
         img = self._backgrounds[size].copy()
+        self._draw_cue(img)
         ox, oy = self.obj.position
         draw_square(img, ox, oy, BLOCK_HALF, OBJECT_RGB)
         ax, ay = self.agent.position
         rgb = AGENT_CLOSED_RGB if self.gripper_closed else AGENT_OPEN_RGB
         draw_ring(img, ax, ay, AGENT_RADIUS, AGENT_RING_WIDTH, rgb)
         return np.round(img).astype(np.uint8)
+
+    def _draw_fixtures(self, img: np.ndarray) -> None:
+        """Static things drawn over the places (PickFlashedBlock: the two other blocks)."""
+
+    def _draw_cue(self, img: np.ndarray) -> None:
+        """The transient cue, while it shows (multi-goal tasks), under the object."""
 
     def _observation(self) -> dict[str, np.ndarray]:
         ax, ay = self.agent.position
@@ -556,19 +586,13 @@ class AliasedTableEnv(gym.Env):
         ``_idle_intent()`` (CookAndReturn: "leave it cooking" = 0 while the item rests on the
         skillet; -1 elsewhere). -1 also means: released off every destination, or no
         progress toward any."""
-        if self._space is None:
-            raise RuntimeError("chunk_intent: call reset() first (the episode has no state yet)")
-        actions = np.asarray(actions, dtype=np.float64)
-        if actions.ndim != 2 or actions.shape[1] != 3 or len(actions) == 0:
-            raise ValueError(f"actions have shape {actions.shape}; accepted: (H, 3) with H >= 1")
-        if not np.all(np.isfinite(actions)):
-            raise ValueError("actions contain NaN or inf; accepted: finite values")
+        actions = self._checked_chunk(actions)
         dests = self.intent_destinations()
         pos = np.array(self.agent.position)
         obj = np.array(self.obj.position)
         holding = self.holding
         held_from = pos.copy() if holding else None
-        for a in np.clip(actions, -1.0, 1.0):
+        for a in actions:
             close = a[2] > 0
             if close and not holding and np.hypot(*(obj - pos)) <= GRASP_RADIUS:
                 holding, held_from = True, pos.copy()
@@ -585,6 +609,17 @@ class AliasedTableEnv(gym.Env):
     def _idle_intent(self) -> int:
         """The intent of a chunk that leaves the object where it is."""
         return -1
+
+    def _checked_chunk(self, actions) -> np.ndarray:
+        if self._space is None:
+            raise RuntimeError("chunk_intent: call reset() first (the episode has no state yet)")
+        actions = np.asarray(actions, dtype=np.float64)
+        dim = self.action_space.shape[0]
+        if actions.ndim != 2 or actions.shape[1] != dim or len(actions) == 0:
+            raise ValueError(f"actions have shape {actions.shape}; accepted: (H, {dim}) with H >= 1")
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("actions contain NaN or inf; accepted: finite values")
+        return np.clip(actions, -1.0, 1.0)
 
 
 def _two_places(rng: np.random.Generator) -> np.ndarray:
@@ -734,8 +769,181 @@ class MoveBlockToOppositeGridEnv(MoveBlockToOtherGridEnv):
         return 4 if near_centre else 2
 
 
+class _TransientCueEnv(AliasedTableEnv):
+    """Multi-goal tasks: a cue shows for ``cue_steps`` frames, from step CUE_START on, and
+    then vanishes for good; it alone says which of M candidates the episode is about.
+
+    Before the cue (step 0) and after it, until the expert acts on it, the frames of all
+    intents are the same: the gripper waits in a fixed pose that does not depend on the
+    intent, and nothing that stays (no colour, no layout change, no counter) records the cue.
+    The first frame has no cue on purpose: a history window padded at the episode start with
+    its first frame must not see the cue through the padding. The cue lag is the wait after
+    the cue (``cue_lag`` frames, the decision frame included); the expert then goes on."""
+
+    cue_steps = 2
+    intent_option = "start_place"
+    _hold_resets_on_release = False  # one cue per episode, so one wait
+
+    def cue_visible(self) -> bool:
+        return CUE_START <= self.elapsed < CUE_START + self.cue_steps
+
+    def cue_over(self) -> bool:
+        return self.elapsed >= CUE_START + self.cue_steps
+
+    def _waiting_pose(self) -> bool:
+        """Whether the scene is in the intent-free pose the expert waits in."""
+        raise NotImplementedError
+
+    def _in_hold(self):
+        return self.cue_over() and not self.hold_done and self._waiting_pose()
+
+    def _alias_count(self):
+        # Before the cue and after it, while the expert waits, every intent's frame is the same
+        # (before the cue no history can tell either: the cue is still to come).
+        return self.task.num_intents if self._waiting_pose() and not self.cue_visible() else 1
+
+    def _phase(self):
+        if self.cue_visible():
+            return 1
+        return 0 if not self.cue_over() else (2 if self._waiting_pose() and not self.hold_done else 3)
+
+
+class PickFlashedBlockEnv(_TransientCueEnv):
+    """Three identical blocks stand on three pads in a row; a marker flashes under one of them
+    for FLASH_STEPS frames, and that block must go to the empty pad below the row (M = 3).
+
+    The gripper starts at a fixed home point between the row and the target pad and waits
+    there through the flash and the cue lag, so until it moves, the frames of the three
+    intents are identical. intent = index of the flashed block from the left = its start place.
+
+    Departure (toy): only the flashed block is a pymunk body; the other two are drawn into the
+    static scene, so closing over one of them holds nothing (the paper's blocks are all real)."""
+
+    spec_name = "PickFlashedBlock"
+    cue_steps = FLASH_STEPS
+
+    def _sample_layout(self, rng):
+        c = rng.uniform(-0.1, 0.1, size=2)
+        self.home = c.copy()
+        row = [c + np.array([dx, 0.45]) for dx in (-0.5, 0.0, 0.5)]
+        self.target_pad = c + np.array([0.0, -0.5])
+        return np.stack([*row, self.target_pad]), int(rng.integers(3))
+
+    def _agent_start(self, rng):
+        return self.home.copy()
+
+    def _draw_fixtures(self, img):
+        for k in range(3):
+            if k != self.start_place:
+                draw_square(img, *self.places[k], BLOCK_HALF, OBJECT_RGB)
+
+    def _draw_cue(self, img):
+        if self.cue_visible():  # a marker ring around the block, under it
+            draw_square(img, *self.places[self.start_place], PLACE_HALF, CUE_RGB)
+
+    def _block_untouched(self) -> bool:
+        return not self.holding and np.abs(np.array(self.obj.position) - self.places[self.start_place]).max() < 1e-9
+
+    def _waiting_pose(self):
+        return self._block_untouched() and np.hypot(*(np.array(self.agent.position) - self.home)) < AT_TOL
+
+    def expert_hold(self):
+        return self.home if not self.hold_done and self._block_untouched() else None
+
+    def current_intent(self):
+        return self.start_place
+
+    def intent_destinations(self):
+        return self.places[:3]  # intent k heads for block k first
+
+    def next_destination(self):
+        return self.places[self.start_place] if self._block_untouched() else self.target_pad
+
+    def _is_success(self):
+        return bool(self.rested_on[3] > 0)
+
+    def chunk_intent(self, actions) -> int:
+        """Which block a proposed chunk goes for: the first block it closes over, else the
+        one it got closest to (by more than 0.02 table units); once the flashed block has been
+        taken, a chunk that carries it toward the target pad is the episode's intent. -1: none."""
+        actions = self._checked_chunk(actions)
+        pos = np.array(self.agent.position)
+        start = pos.copy()
+        spots = self.places[:3]
+        if not self._block_untouched():
+            for a in actions:
+                pos = pos + move_toward(pos, a[:2])
+            gain = np.hypot(*(start - self.target_pad)) - np.hypot(*(pos - self.target_pad))
+            return self.start_place if self.holding and gain > 0.02 else -1
+        for a in actions:
+            near = np.hypot(*(spots - pos).T)
+            if a[2] > 0 and near.min() <= GRASP_RADIUS:
+                return int(np.argmin(near))
+            pos = pos + move_toward(pos, a[:2])
+        gain = np.hypot(*(start - spots).T) - np.hypot(*(pos - spots).T)
+        return int(np.argmax(gain)) if gain.max() > 0.02 else -1
+
+
+class InspectLabelAndPlaceEnv(_TransientCueEnv):
+    """The block rests on a scanner pad between two identical target pads (mirror images
+    about the scanner); a label tag shows beside the scanner for LABEL_STEPS frames, on the
+    side of the matching pad, and vanishes. The block must go to that pad (M = 2).
+
+    The gripper starts over the block, grasps it and holds it on the scanner through the
+    label and the cue lag; then the carry left or right starts. intent 0 = the left pad."""
+
+    spec_name = "InspectLabelAndPlace"
+    cue_steps = LABEL_STEPS
+    intent_option = "label"
+    grasp_while_holding = True
+
+    def reset(self, *, seed=None, options=None):
+        options = dict(options or {})
+        label = options.pop("label", None)
+        if label is not None and (isinstance(label, bool) or label not in (0, 1)):
+            raise ValueError(f"label={label!r}; accepted: 0 (left pad) or 1 (right pad)")
+        self._forced_label = label
+        return super().reset(seed=seed, options=options)
+
+    def _sample_layout(self, rng):
+        c = rng.uniform(-0.15, 0.15, size=2)
+        half = int(rng.integers(8, 11)) * MAX_SPEED  # whole expert steps (see _two_places)
+        self.label = int(rng.integers(2))
+        if self._forced_label is not None:
+            self.label = int(self._forced_label)
+        self.scanner = c.copy()
+        return np.stack([c - [half, 0.0], c, c + [half, 0.0]]), 1
+
+    def _agent_start(self, rng):
+        return self.scanner.copy()
+
+    def _draw_cue(self, img):
+        if self.cue_visible():  # a tag beside the scanner, on the matching pad's side
+            side = -1.0 if self.label == 0 else 1.0
+            draw_square(img, self.scanner[0] + side * (PLACE_HALF + 0.07), self.scanner[1], 0.05, CUE_RGB)
+
+    def _waiting_pose(self):
+        return np.hypot(*(np.array(self.agent.position) - self.scanner)) < AT_TOL and \
+            np.hypot(*(np.array(self.obj.position) - self.scanner)) < 1e-3
+
+    def expert_hold(self):
+        if self.hold_done:
+            return None
+        return self.scanner  # grasp at once (the expert's grip is "closed" while it holds)
+
+    def current_intent(self):
+        return self.label
+
+    def intent_destinations(self):
+        return self.places[[0, 2]]
+
+    def _is_success(self):
+        return bool(self.rested_on[0 if self.label == 0 else 2] > 0)
+
+
 ENV_CLASSES = {cls.spec_name: cls for cls in (MoveBlockOutAndBackEnv, CookAndReturnEnv,
-                                              MoveBlockToOtherGridEnv, MoveBlockToOppositeGridEnv)}
+                                              MoveBlockToOtherGridEnv, MoveBlockToOppositeGridEnv,
+                                              PickFlashedBlockEnv, InspectLabelAndPlaceEnv)}
 for _env_id, _spec in TASKS.items():
     if _env_id not in gym.registry:
         # No TimeLimit wrapper: the env truncates at TaskSpec.step_limit(cue_lag) itself.
@@ -773,7 +981,8 @@ def expert_action(env: gym.Env) -> np.ndarray:
         raise RuntimeError("expert_action: call env.reset() first (the episode has no state yet)")
     hold = e.expert_hold()
     if hold is not None:  # the stretch that makes the cue lag: stay (or go) there
-        return np.array([hold[0], hold[1], 1.0 if e.holding else -1.0], np.float32)
+        grip = 1.0 if e.holding or e.grasp_while_holding else -1.0
+        return np.array([hold[0], hold[1], grip], np.float32)
     agent = np.array(e.agent.position)
     obj = np.array(e.obj.position)
     if e.holding:
@@ -917,7 +1126,8 @@ def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZ
                        perturb: float = 0.0, cue_lag: int | None = None):
     """Roll out the expert once. Returns (list of per-step records, success). Each record
     holds the observation before the step, the expert's action, the info before the step,
-    the geometry vector and, if ``render_size`` is given, a larger rendered frame. With
+    the geometry vector, whether a transient cue shows (``cue``) and, if ``render_size`` is
+    given, a larger rendered frame. With
     ``perturb`` > 0 each step executes ``perturbed_action`` instead, with that probability
     (its own random stream, seeded by ``seed``)."""
     if not 0.0 <= perturb < 1.0:
@@ -931,7 +1141,8 @@ def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZ
     records, success = [], False
     while True:
         action = expert_action(env)
-        rec = {"obs": obs, "action": action, "info": info, "geometry": env.unwrapped.geometry()}
+        rec = {"obs": obs, "action": action, "info": info, "geometry": env.unwrapped.geometry(),
+               "cue": env.unwrapped.cue_visible()}
         if render_size:
             rec["frame"] = env.render()
         records.append(rec)
@@ -1007,24 +1218,28 @@ def draw_strip_cell(ax, image: np.ndarray, ambiguous: bool, title: str) -> None:
 
 
 def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
-                   size: int = 128, max_frames: int = 16) -> None:
-    """One row per task: every ``every``-th frame of an expert episode, titled with the step
-    and the latent intent; frames inside an ambiguity window get a red border."""
+                   size: int = 128, max_frames: int = 16, cue_lag: str | int = "benchmark") -> None:
+    """One row per task: every ``every``-th frame of an expert episode (at the task's
+    benchmark cue lag, or at ``cue_lag``), plus every frame of a transient cue (titled "cue"),
+    each titled with the step and the latent intent; frames inside an ambiguity window get a
+    red border."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = []
     for task in tasks:
-        records, _ = run_expert_episode(task, seed, render_size=size)
-        idx = list(range(0, len(records), every))[:max_frames]
+        lag = TASKS[resolve_task(task)].benchmark_cue_lag if cue_lag == "benchmark" else cue_lag
+        records, _ = run_expert_episode(task, seed, render_size=size, cue_lag=lag)
+        cue = [t for t, r in enumerate(records) if r["cue"]]
+        idx = sorted(set(range(0, len(records), every)[:max_frames - len(cue)]) | set(cue))
         if idx[-1] != len(records) - 1 and len(idx) < max_frames:
             idx.append(len(records) - 1)
-        rows.append((resolve_task(task), records, idx))
+        rows.append((resolve_task(task), records, idx, lag))
     ncols = max(len(r[2]) for r in rows)
     fig, axes = plt.subplots(len(rows), ncols, figsize=(1.25 * ncols, 1.55 * len(rows)),
                              squeeze=False)
-    for r, (env_id, records, idx) in enumerate(rows):
+    for r, (env_id, records, idx, lag) in enumerate(rows):
         for c in range(ncols):
             ax = axes[r][c]
             ax.set_xticks([])
@@ -1035,10 +1250,13 @@ def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
             rec = records[idx[c]]
             amb, m = rec["info"]["ambiguous"], rec["info"]["num_intents"]
             draw_strip_cell(ax, rec["frame"], amb, f"t={idx[c]} z={rec['info']['intent']}"
-                            + (f" M={m}" if amb else ""))
-        axes[r][0].set_ylabel(TASKS[env_id].name, fontsize=6)
-    fig.suptitle("Expert episodes (seed %d). Red border: ambiguity window (the frame alone "
-                 "leaves M continuations plausible); z: latent intent" % seed, fontsize=7)
+                            + (f" M={m}" if amb else "") + (" cue" if rec["cue"] else ""))
+            if rec["cue"]:
+                ax.set_title(ax.get_title(), fontsize=6, color="darkorange")
+        axes[r][0].set_ylabel(f"{TASKS[env_id].name}\nlag {lag}", fontsize=6)
+    fig.suptitle("Expert episodes (seed %d) at the cue lag on the left. Red border: ambiguity "
+                 "window (the frame alone leaves M continuations plausible); z: latent intent; "
+                 "orange 'cue': the transient cue shows" % seed, fontsize=7)
     fig.tight_layout()
     fig.savefig(out, dpi=150)
     plt.close(fig)
@@ -1055,14 +1273,19 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0, help="reset seed of the episode")
     parser.add_argument("--every", type=int, default=4, help="draw every N-th step")
     parser.add_argument("--size", type=int, default=128, help="pixels per frame in the strip")
+    parser.add_argument("--cue-lag", default="benchmark",
+                        help="'benchmark' (each task's benchmark_cue_lag, default) or an int >= 1")
     args = parser.parse_args(argv)
+    cue_lag = args.cue_lag if args.cue_lag == "benchmark" else check_cue_lag(
+        int(args.cue_lag) if args.cue_lag.isdigit() else args.cue_lag)
     if args.task == "all":
         tasks = list(TASKS)
     elif args.task in FAMILIES:
         tasks = [k for k, s in TASKS.items() if s.family == args.task]
     else:
         tasks = [resolve_task(args.task)]
-    draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size)
+    draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size,
+                   cue_lag=cue_lag)
     print(f"wrote {args.out}")
 
 

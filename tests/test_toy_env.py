@@ -135,6 +135,42 @@ def test_crossing_path_alias_is_real(task, n_places):
                         assert d.max() <= ALIAS_TOL
 
 
+MULTI_GOAL = [t for t, s in toy_env.TASKS.items() if s.family == "multi_goal"]
+
+
+def _cue_pixels(image):
+    """Pixels drawn in the cue's colour (within 40 levels per channel)."""
+    return int((np.abs(image.astype(np.float32) - toy_env.CUE_RGB).max(axis=-1) < 40).sum())
+
+
+@pytest.mark.parametrize("task_id", MULTI_GOAL)
+def test_multi_goal_alias_is_real_and_nothing_keeps_the_cue(task_id):
+    """One layout, every intent: the cue shows for ``cue_steps`` frames (fewer than 4 for the
+    flash, so a stride-4 sampling can step over it), from CUE_START on; every window frame of
+    one intent is bit-identical to the same step of every other intent (proprio too); after
+    the cue no frame shows its colour, and the frames of the intents stay identical until the
+    expert acts on the cue (the benchmark lag's wait included)."""
+    env_cls = toy_env.ENV_CLASSES[toy_env.TASKS[task_id].name]
+    if task_id.endswith("PickFlashedBlock-v0"):
+        assert env_cls.cue_steps < 4
+    lag = toy_env.TASKS[task_id].benchmark_cue_lag
+    for seed in range(3):
+        runs = [toy_env.run_expert_episode(task_id, seed, options=o, cue_lag=lag)[0]
+                for o in toy_env.intent_options(task_id)]
+        for run in runs:
+            shows = [t for t, r in enumerate(run) if _cue_pixels(r["obs"]["image"]) > 0]
+            assert shows == list(range(toy_env.CUE_START, toy_env.CUE_START + env_cls.cue_steps))
+        waits = [[t for t, r in enumerate(run) if r["info"]["ambiguous"]] for run in runs]
+        assert all(w == waits[0] for w in waits)  # the same steps, whatever the intent
+        assert waits[0] == [0] + list(range(toy_env.CUE_START + env_cls.cue_steps,
+                                            toy_env.CUE_START + env_cls.cue_steps + lag))
+        for t in waits[0]:
+            for run in runs[1:]:
+                assert run[t]["obs"]["image"].tobytes() == runs[0][t]["obs"]["image"].tobytes()
+                assert run[t]["obs"]["proprio"].tobytes() == runs[0][t]["obs"]["proprio"].tobytes()
+        assert len({r[waits[0][-1]]["info"]["destination"] for r in runs}) == len(runs)
+
+
 def test_cook_dwell_frames_are_identical_and_marked():
     """While the item cooks, the frames do not change: waiting (intent 0) and taking it back
     (intent 1, after DWELL_STEPS) look the same, and all are marked ambiguous."""
@@ -175,14 +211,10 @@ def test_outside_windows_nearest_neighbour_has_the_same_intent(task_id):
 @pytest.mark.parametrize("task_id", TASK_IDS)
 def test_outside_windows_no_other_intent_looks_the_same(task_id):
     """In one layout, no frame outside the ambiguity windows has a same-looking frame of
-    another intent (crossing-path: the runs from every start place of the layout)."""
-    n = toy_env.TASKS[task_id].num_intents  # crossing-path: one place per intent
+    another intent (the runs of every intent of the layout: ``toy_env.intent_options``)."""
     for seed in range(3):
-        if toy_env.TASKS[task_id].family == "crossing_path":
-            runs = [toy_env.run_expert_episode(task_id, seed, options={"start_place": k})[0]
-                    for k in range(n)]
-        else:
-            runs = [toy_env.run_expert_episode(task_id, seed)[0]]
+        runs = [toy_env.run_expert_episode(task_id, seed, options=options)[0]
+                for options in toy_env.intent_options(task_id)]
         records = [r for run in runs for r in run]
         imgs = _images(records)
         intents = np.array([r["info"]["intent"] for r in records])
@@ -218,7 +250,8 @@ def test_chunk_intent_reads_real_expert_chunks(task_id):
                         fake = np.tile(np.r_[dest[other], 1.0], (h, 1))
                         assert env.chunk_intent(fake) == other
         env.step(rec["action"])
-    assert checked >= 5
+    # multi-goal windows at cue lag 1: the frame before the cue and the decision frame
+    assert checked >= (2 if toy_env.TASKS[task_id].family == "multi_goal" else 5)
 
 
 def test_chunk_intent_events():
@@ -283,7 +316,7 @@ def test_fuzz_random_and_extreme_actions():
     no NaN, every object stays on the table."""
     rng = np.random.default_rng(0)
     steps = 0
-    per_task = 25_000
+    per_task = -(-10**5 // len(TASK_IDS))
     for task_id in TASK_IDS:
         env = toy_env.make_env(task_id)
         env.reset(seed=int(rng.integers(1 << 30)))
@@ -306,7 +339,7 @@ def test_fuzz_random_and_extreme_actions():
             steps += 1
             if term or trunc:
                 env.reset(seed=int(rng.integers(1 << 30)))
-    assert steps == 10**5
+    assert steps == per_task * len(TASK_IDS) >= 10**5
 
 
 def test_demo_file_round_trip_and_errors(tmp_path):
