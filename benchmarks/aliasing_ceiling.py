@@ -7,7 +7,8 @@ perfectly would. Plausible: a destination z such that the carried object lies on
 line between z and another place (the expert carries along such lines both ways), so two on
 the two-place tasks, and two (a diagonal) or four (at the exact centre) on the 2x2 grid. In
 CookAndReturn's dwell the frame does not tell whether the item has cooked: there it draws
-"wait" or "take it back" at every decision. It prints, per task, the success rate with a
+"wait" or "take it back" at every decision. On multi-goal tasks it draws the block (or pad)
+among all M while the frame is ambiguous and fails on a wrong draw. It prints, per task, the success rate with a
 Wilson 95% interval within the task's step limit, and the switch probability 1 - 1/M.
 
     python benchmarks/aliasing_ceiling.py [--episodes 200] [--n-action-steps 4] [--seed 0]
@@ -44,10 +45,40 @@ def plausible_destinations(env) -> np.ndarray:
     return np.array(keep if keep else range(len(dests)))
 
 
+def run_expert_to_the_end(env, info) -> bool:
+    while not info["is_success"]:
+        _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
+        if terminated or truncated:
+            break
+    return bool(info["is_success"])
+
+
+def uncommitted_multi_goal_episode(env, n_action_steps: int, rng: np.random.Generator) -> bool:
+    """Multi-goal tasks: while the frame is ambiguous (the wait before and after the cue) the
+    policy re-draws an intent uniformly at every decision; when the expert would go on, it
+    goes for the drawn one. A wrong draw fails: the frame then shows a carry (or a grasp) the
+    demos always finish, so nothing sends the policy back (the episode is counted lost)."""
+    u = env.unwrapped
+    drawn, info = None, u._info()
+    for t in range(u.max_episode_steps):
+        if info["ambiguous"] and (t % n_action_steps == 0 or drawn is None):
+            drawn = int(rng.integers(u.task.num_intents))
+        if u.hold_done:  # the expert goes on from this frame: the policy goes for its draw
+            if drawn != u.current_intent():
+                return False
+            return run_expert_to_the_end(env, info)
+        _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
+        if terminated or truncated:
+            return bool(info["is_success"])
+    return False
+
+
 def uncommitted_episode(task_id: str, seed: int, n_action_steps: int, rng: np.random.Generator) -> bool:
     env = toy_env.make_env(task_id)
     env.reset(seed=seed)
     u = env.unwrapped
+    if u.task.family == "multi_goal":
+        return uncommitted_multi_goal_episode(env, n_action_steps, rng)
     dest, waiting = None, None
     for t in range(toy_env.TASKS[task_id].max_episode_steps):
         expert = toy_env.expert_action(env)
