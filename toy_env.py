@@ -7,13 +7,20 @@ What lives here
       between agent and object, created when the gripper closes over the object and removed
       on release: the object is pulled under the gripper by the joint, never teleported.
     * A numpy rasteriser (no pygame, no OpenCV) that draws small square RGB uint8 frames.
-    * Four tasks in two of the paper's families (AliasBench, Sec. 3 and Appendix tables):
+    * Six tasks in three of the paper's four families (AliasBench, Sec. 3 and Appendix tables):
         back-and-forth (latent factor: the current phase)
             MoveBlockOutAndBack   pad A -> pad B, release, pick up again, back to A
             CookAndReturn         plate -> skillet, leave it DWELL_STEPS steps, back to plate
         crossing-path (latent factor: the recent source)
             MoveBlockToOtherGrid     one of two identical grids -> the other one   (M = 2)
             MoveBlockToOppositeGrid  one of four grids in a 2x2 -> the diagonal one (M = 4)
+        multi-goal (latent factor: a transient cue)
+            PickFlashedBlock      three identical blocks, one flashes FLASH_STEPS frames (M = 3)
+            InspectLabelAndPlace  a label shows LABEL_STEPS frames: left or right pad (M = 2)
+      The bimanual family is not modelled (one gripper, 3-value actions).
+    * The cue lag (CUE_LAG_NOTE): ``make_env(task, cue_lag=L)`` puts a stationary stretch of
+      L intent-free frames between the last frame that reveals the intent and the decision
+      that needs it; L = 1 (the default) is the original tasks, bit for bit.
     * Scripted experts (``expert_action``), the demo collector (``collect_demos``, ``Demos``),
       and a command line that draws a filmstrip of one expert episode.
 

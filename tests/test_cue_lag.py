@@ -137,3 +137,22 @@ def test_expert_succeeds_at_the_benchmark_lag(task_id):
     wins = sum(toy_env.run_expert_episode(task_id, s, cue_lag=lag)[1]
                for s in toy_env.episode_seeds(0, 100))
     assert wins >= 99
+
+
+def test_window_coverage_shows_the_three_contrasts():
+    """benchmarks/window_coverage.py on 3 layouts: at the benchmark lags, last-4 misses rows
+    that 16 frames recover (MoveBlockOutAndBack), 4-of-16 misses the flash that 16 consecutive
+    frames see (PickFlashedBlock), and only K = 24 reaches the cue 20 steps back
+    (MoveBlockToOppositeGrid); the frame alone recovers nothing."""
+    import importlib.util
+    import os
+    path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks", "window_coverage.py")
+    spec = importlib.util.spec_from_file_location("window_coverage", path)
+    wc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(wc)
+    cov = {name: wc.coverage(wc.layout_episodes(name, 3, toy_env.TASKS[toy_env.resolve_task(name)].benchmark_cue_lag))
+           for name in ("MoveBlockOutAndBack", "PickFlashedBlock", "MoveBlockToOppositeGrid")}
+    assert cov["MoveBlockOutAndBack"]["last4"] < 0.9 and cov["MoveBlockOutAndBack"]["last16"] == 1.0
+    assert cov["PickFlashedBlock"]["4of16"] < cov["PickFlashedBlock"]["last16"] - 0.3
+    assert cov["MoveBlockToOppositeGrid"]["last16"] < 1.0 == cov["MoveBlockToOppositeGrid"]["last24"]
+    assert all(c["frame"] == 0.0 for c in cov.values())
