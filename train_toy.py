@@ -55,9 +55,10 @@ FIXED_MODEL_FIELDS = ("variant", "image_size", "proprio_dim", "action_dim", "geo
 
 
 def toy_model_config() -> ivm.IntentVLAConfig:
-    """The model defaults, with the toy tasks' instructions and intent count."""
-    return ivm.IntentVLAConfig(instructions=tuple(s.instruction for s in toy_env.TASKS.values()),
-                               num_intents=max(s.num_intents for s in toy_env.TASKS.values()))
+    """The model defaults, with the largest intent count of the toy tasks (the oracle's intent
+    ids are place ids, and no task has more places than that). The instructions are set per
+    run from its tasks (``TrainConfig.model_config``)."""
+    return ivm.IntentVLAConfig(num_intents=max(s.num_intents for s in toy_env.TASKS.values()))
 
 
 # ----------------------------------------------------------------------------- config
@@ -145,8 +146,11 @@ class TrainConfig:
         return names
 
     def model_config(self, variant: str) -> ivm.IntentVLAConfig:
-        """The model's config for one variant of this run."""
-        return dataclasses.replace(self.model, variant=variant)
+        """The model's config for one variant of this run. The run's tasks fix the instruction
+        vocabulary, so a policy's words (and its initial weights) do not change when tasks are
+        added to the project."""
+        instructions = tuple(toy_env.TASKS[k].instruction for k in self.task_ids())
+        return dataclasses.replace(self.model, variant=variant, instructions=instructions)
 
     def validate(self) -> None:
         self.task_ids()
