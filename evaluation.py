@@ -6,7 +6,10 @@ What lives here
     * ``run_episode``: one closed-loop episode that records, at every decision inside an
       ambiguity window, ICC-L2 and both P_switch estimates (rollout and model).
     * ``evaluate``: success with a Wilson interval and those metrics over held-out seeds.
-    * The result figures and table of a run: ``plot_results``, ``plot_rollouts``, ``format_table``.
+    * The result figures and table of a run: ``plot_results``, ``plot_rollouts``, ``format_table``,
+      and ``animate_rollouts`` (the README's GIF), which the command line draws from a run folder:
+
+        python evaluation.py runs/default --task MoveBlockOutAndBack --out docs/rollouts.gif
 
 What does not live here: training (train_toy.py), the model (intentvla_mini.py), the tasks
 (toy_env.py), the notebooks' analyses (notebooks/lesson_helpers.py).
@@ -23,10 +26,11 @@ import torch
 
 import intentvla_mini as ivm
 import toy_env
-from run_utils import ProgressBar
+from run_utils import ProgressBar, read_json
 
 # Functions that only present numbers (left out of the code version, see train_toy.code_version).
-PRESENTATION = ("plot_results", "plot_rollouts", "format_table")
+POLICY_LABELS = {"frame": "frame-only", "intent": "IntentVLA-mini", "oracle": "oracle"}
+PRESENTATION = ("plot_results", "plot_rollouts", "animate_rollouts", "format_table", "main")
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -103,7 +107,7 @@ def policy_obs(obs: dict, info: dict, instruction: str) -> dict:
 
 @torch.no_grad()
 def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samples: int = 0,
-                frames: bool = False) -> dict:
+                frames: bool = False, render_size: int = 96) -> dict:
     """One closed-loop episode. At every decision (a new chunk) it records the chunk and,
     inside ambiguity windows, the pieces of ICC-L2 and of both P_switch estimates:
 
@@ -112,7 +116,8 @@ def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samp
       a planned, committed change of leg is not a switch);
     * model: ``model_samples`` chunks drawn at t (their rest judged at t + r) and at t + r
       give p_t(z) and p_{t+r}(z), and P_switch = 1 - sum_z p_t(z) p_{t+r}(z)."""
-    env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None, render_size=96)
+    env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None,
+                             render_size=render_size)
     spec = toy_env.TASKS[toy_env.resolve_task(task_id)]
     obs, info = env.reset(seed=seed)
     u = env.unwrapped
@@ -277,6 +282,52 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
     return path
 
 
+def animate_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
+                     fps: int = 8, size: int = 112) -> str:
+    """The episodes of ``plot_rollouts`` (one per policy, same seed, same start) as one GIF,
+    side by side and step by step; inside an ambiguity window a panel has a red border and says
+    so. A policy that finishes early keeps showing its last frame. Written with matplotlib's
+    Pillow writer; returns ``out``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    rows = []
+    for name, policy in policies.items():
+        torch.manual_seed(seed)
+        rows.append((name, run_episode(policy, task_id, seed, frames=True, render_size=size)))
+    n = max(len(ep["frames"]) for _, ep in rows)
+    fig, axes = plt.subplots(1, len(rows), figsize=(2.3 * len(rows), 2.7), squeeze=False)
+    images = []
+    for ax, (_, ep) in zip(axes[0], rows):
+        ax.set_xticks([])
+        ax.set_yticks([])
+        images.append(ax.imshow(ep["frames"][0][0]))
+    fig.suptitle(f"{toy_env.TASKS[task_id].name}, same start (seed {seed})", fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+
+    def draw(i):
+        for ax, im, (name, ep) in zip(axes[0], images, rows):
+            img, amb, t = ep["frames"][min(i, len(ep["frames"]) - 1)]
+            im.set_data(img)
+            end = i >= len(ep["frames"]) - 1
+            verdict = (" success" if ep["success"] else " failed") if end else ""
+            ax.set_title(f"{POLICY_LABELS.get(name, name)}  t={t}{verdict}\n"
+                         f"{'ambiguity window' if amb else ''}",
+                         fontsize=7, color="red" if amb else "black")
+            for spine in ax.spines.values():
+                spine.set_edgecolor("red" if amb else "0.7")
+                spine.set_linewidth(3 if amb else 0.5)
+        return images
+
+    # The last frame is held one second longer, so the verdict can be read before the loop.
+    FuncAnimation(fig, draw, frames=list(range(n)) + [n - 1] * fps).save(
+        out, writer=PillowWriter(fps=fps), dpi=80)
+    plt.close(fig)
+    return out
+
+
 # ----------------------------------------------------------------------------- main
 def format_table(records: list[dict]) -> str:
     head = (f"{'task':<26}{'policy':<9}{'success':>8}{'95% CI':>14}{'ICC mean':>10}{'ICC p90':>9}"
@@ -289,3 +340,35 @@ def format_table(records: list[dict]) -> str:
                      f"{r['icc_l2_p90']:>9.3f}{r['p_switch_rollout']:>9.2f}"
                      f"{r['p_switch_model']:>10.2f}{r['p_switch_theory']:>7.2f}")
     return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    """Draw the side-by-side GIF of a trained run's policies on one task."""
+    import argparse
+    ap = argparse.ArgumentParser(
+        description="Draw one held-out episode of each policy of a run folder side by side, as a "
+                    "GIF: same task, same start, the ambiguity window marked in red.")
+    ap.add_argument("run", help="a run folder of train_toy.py (with one sub-folder per policy)")
+    ap.add_argument("--policies", default="frame,intent", help="comma-separated sub-folders, in panel order")
+    ap.add_argument("--task", default="MoveBlockOutAndBack", help="task id or bare name")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="episode seed (default: the first evaluation episode of the run's seed)")
+    ap.add_argument("--out", default="docs/rollouts.gif", help="GIF to write")
+    ap.add_argument("--fps", type=int, default=8, help="frames per second")
+    args = ap.parse_args(argv)
+    task_id = toy_env.resolve_task(args.task)
+    policies = {}
+    for name in args.policies.split(","):
+        folder = os.path.join(args.run, name)
+        if not os.path.isdir(folder):
+            raise SystemExit(f"{folder!r} is not a folder; accepted: a policy sub-folder of {args.run!r}")
+        policies[name] = ivm.IntentVLAPolicy.from_pretrained(folder)
+        policies[name].eval()
+    if args.seed is None:  # the run's seed is in its results records
+        records = read_json(os.path.join(args.run, "results.json"))
+        args.seed = toy_env.episode_seeds(records[0]["seed"], 1, "eval")[0]
+    print(animate_rollouts(policies, task_id, args.seed, args.out, fps=args.fps))
+
+
+if __name__ == "__main__":
+    main()
