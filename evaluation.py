@@ -3,7 +3,7 @@
 What lives here
     * The metrics: ``icc_l2`` (Eq. icc_l2), ``p_switch`` (P_switch = 1 - sum_z p_t(z) p_{t+r}(z)),
       ``p_switch_theory`` (1 - 1/M), ``intent_distribution``, ``switch_rate``, ``wilson_interval``.
-    * ``run_episode``: one closed-loop episode that records, at every decision inside an
+    * ``run_episodes``: closed-loop episodes, stepped together, that record, at every decision inside an
       ambiguity window, ICC-L2 and both P_switch estimates (rollout and model).
     * ``evaluate``: success with a Wilson interval and those metrics over held-out seeds.
     * The result figures and table of a run: ``plot_results``, ``plot_rollouts``, ``format_table``,
@@ -106,76 +106,105 @@ def policy_obs(obs: dict, info: dict, instruction: str) -> dict:
 
 
 @torch.no_grad()
-def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samples: int = 0,
-                frames: bool = False, render_size: int = 96) -> dict:
-    """One closed-loop episode. At every decision (a new chunk) it records the chunk and,
-    inside ambiguity windows, the pieces of ICC-L2 and of both P_switch estimates:
+def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], model_samples: int = 0,
+                 frames: bool = False, render_size: int = 96, on_done=None) -> list[dict]:
+    """Closed-loop episodes of ``seeds``, stepped together: at each step the episodes that
+    replan share one forward pass (``IntentVLAPolicy.select_actions``), and so do the model
+    samples. At every decision (a new chunk) it records the chunk and, inside ambiguity
+    windows, the pieces of ICC-L2 and of both P_switch estimates:
 
     * rollout: at decision t + r, is the rest of the chunk planned at t heading for another
       intent than the new chunk? (both judged by ``chunk_intent`` from the state at t + r, so
       a planned, committed change of leg is not a switch);
     * model: ``model_samples`` chunks drawn at t (their rest judged at t + r) and at t + r
-      give p_t(z) and p_{t+r}(z), and P_switch = 1 - sum_z p_t(z) p_{t+r}(z)."""
-    env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None,
-                             render_size=render_size)
+      give p_t(z) and p_{t+r}(z), and P_switch = 1 - sum_z p_t(z) p_{t+r}(z).
+
+    The random stream is seeded with the first seed, so one episode alone is reproducible;
+    in a batch an episode's noise depends on its companions (same statistics, other draws).
+    ``on_done(episode)`` is called as each episode ends."""
+    if not seeds:
+        return []
     spec = toy_env.TASKS[toy_env.resolve_task(task_id)]
-    obs, info = env.reset(seed=seed)
-    u = env.unwrapped
-    policy.reset()
     r = policy.config.n_action_steps
-    prev = None  # (chunk, samples) of the previous decision, if it was in a window
-    icc, switches, p_model, theory, pictures = [], [], [], [], []
-    t = 0
-    while True:
-        pobs = policy_obs(obs, info, spec.instruction)
-        decision = policy.queue_empty()
-        samples = None
-        if decision and info["ambiguous"] and model_samples:
-            # On a forked RNG, so that measuring does not change the episode being measured.
+    torch.manual_seed(seeds[0])
+    eps = []
+    for seed in seeds:
+        env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None,
+                                 render_size=render_size)
+        obs, info = env.reset(seed=seed)
+        eps.append({"env": env, "obs": obs, "info": info, "rollout": policy.new_rollout(),
+                    "prev": None,  # (chunk, samples, t) of the previous decision, if it was in a window
+                    "icc": [], "switches": [], "p_model": [], "theory": [], "frames": []})
+    running, t = list(eps), 0
+    while running:
+        pobs = [policy_obs(e["obs"], e["info"], spec.instruction) for e in running]
+        decisions = [not e["rollout"].queue for e in running]
+        measured = [i for i, e in enumerate(running) if decisions[i] and e["info"]["ambiguous"]] if model_samples else []
+        samples = [None] * len(running)
+        if measured:
+            # On a forked RNG, so that measuring does not change the episodes being measured.
             with torch.random.fork_rng():
-                torch.manual_seed(seed * 1000 + t)
-                samples = policy.sample_chunks(pobs, model_samples)
-        action = policy.select_action(pobs)
-        if frames:
-            pictures.append((env.render(), bool(info["ambiguous"]), t))
-        if decision:
-            chunk = policy.last_chunk
-            if info["ambiguous"] and prev is not None and prev[2] == t - r:
-                old_chunk, old_samples, _ = prev
-                icc.append(icc_l2(old_chunk, chunk, r))
-                switches.append((u.chunk_intent(old_chunk[r:]), u.chunk_intent(chunk)))
-                m = info["num_intents"]
-                theory.append(p_switch_theory(m))
-                if samples is not None and old_samples is not None:
-                    n_z = spec.num_intents
-                    p_old = intent_distribution([u.chunk_intent(c[r:]) for c in old_samples], n_z)
-                    p_new = intent_distribution([u.chunk_intent(c) for c in samples], n_z)
-                    if not (np.isnan(p_old).any() or np.isnan(p_new).any()):
-                        p_model.append(p_switch(p_old, p_new))
-            prev = (chunk, samples, t) if info["ambiguous"] else None
-        obs, _, terminated, truncated, info = env.step(action)
+                torch.manual_seed(seeds[0] * 1000 + t)
+                drawn = policy.sample_chunks_batch([pobs[i] for i in measured],
+                                                   [running[i]["rollout"] for i in measured], model_samples)
+            for i, chunks in zip(measured, drawn):
+                samples[i] = chunks
+        actions = policy.select_actions(pobs, [e["rollout"] for e in running])
+        for e, decision, sampled, action in zip(running, decisions, samples, actions):
+            info, u = e["info"], e["env"].unwrapped
+            if frames:
+                e["frames"].append((e["env"].render(), bool(info["ambiguous"]), t))
+            if decision:
+                chunk, prev = e["rollout"].last_chunk, e["prev"]
+                if info["ambiguous"] and prev is not None and prev[2] == t - r:
+                    old_chunk, old_samples, _ = prev
+                    e["icc"].append(icc_l2(old_chunk, chunk, r))
+                    e["switches"].append((u.chunk_intent(old_chunk[r:]), u.chunk_intent(chunk)))
+                    e["theory"].append(p_switch_theory(info["num_intents"]))
+                    if sampled is not None and old_samples is not None:
+                        n_z = spec.num_intents
+                        p_old = intent_distribution([u.chunk_intent(c[r:]) for c in old_samples], n_z)
+                        p_new = intent_distribution([u.chunk_intent(c) for c in sampled], n_z)
+                        if not (np.isnan(p_old).any() or np.isnan(p_new).any()):
+                            e["p_model"].append(p_switch(p_old, p_new))
+                e["prev"] = (chunk, sampled, t) if info["ambiguous"] else None
+            e["obs"], _, terminated, truncated, e["info"] = e["env"].step(action)
+            e["steps"] = t + 1
+            e["done"] = terminated or truncated
         t += 1
-        if terminated or truncated:
-            break
-    env.close()
-    return {"success": bool(info["is_success"]), "steps": t, "icc": icc, "switches": switches,
-            "p_model": p_model, "theory": theory, "frames": pictures}
+        for e in [e for e in running if e["done"]]:
+            e["env"].close()
+            e["success"] = bool(e["info"]["is_success"])
+            if on_done is not None:
+                on_done(e)
+        running = [e for e in running if not e["done"]]
+    keys = ("success", "steps", "icc", "switches", "p_model", "theory", "frames")
+    return [{k: e[k] for k in keys} for e in eps]
+
+
+def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samples: int = 0,
+                frames: bool = False, render_size: int = 96) -> dict:
+    """One closed-loop episode (``run_episodes`` of one seed)."""
+    return run_episodes(policy, task_id, [seed], model_samples, frames, render_size)[0]
 
 
 def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: int,
              model_samples: int = 16, history_ablation: str = "none") -> dict:
     """Closed-loop evaluation on ``n_episodes`` held-out seeds (``toy_env.episode_seeds(seed,
-    n, "eval")``, disjoint from the demos'), with the history damaged by ``history_ablation``."""
+    n, "eval")``, disjoint from the demos'), run together (``run_episodes``), with the history
+    damaged by ``history_ablation``."""
     policy.eval()
     policy.history_ablation = history_ablation
     t0 = time.time()
     seeds = toy_env.episode_seeds(seed, n_episodes, split="eval")
-    eps = []
     bar = ProgressBar(max(1, len(seeds)), f"  eval {toy_env.TASKS[task_id].name}")
-    for i, s in enumerate(seeds):
-        torch.manual_seed(s)
-        eps.append(run_episode(policy, task_id, s, model_samples))
-        bar.update(i + 1, success=float(np.mean([e["success"] for e in eps])))
+    done = []
+
+    def progress(episode):
+        done.append(episode["success"])
+        bar.update(len(done), success=float(np.mean(done)))
+
+    eps = run_episodes(policy, task_id, seeds, model_samples, on_done=progress)
     policy.history_ablation = "none"
     wins = sum(e["success"] for e in eps)
     icc = np.array([x for e in eps for x in e["icc"]])

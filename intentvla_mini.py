@@ -1243,6 +1243,18 @@ def _autocast(method: Callable) -> Callable:
     return wrapped
 
 
+@dataclasses.dataclass
+class Rollout:
+    """The state of one closed-loop episode: past frames by step, the memory bank (memory
+    variant), the queue of actions still to execute, and the chunk last planned."""
+
+    bank: "MemoryBank | None" = None
+    frames: dict = dataclasses.field(default_factory=dict)  # step -> checked frame (+ tokens)
+    t: int = 0  # the step of the next observation
+    queue: deque = dataclasses.field(default_factory=deque)
+    last_chunk: np.ndarray | None = None
+
+
 class IntentVLAPolicy(nn.Module):
     """The LeRobot-style wrapper over ``IntentVLA`` (``self.model``): what a user calls.
 
@@ -1475,16 +1487,21 @@ class IntentVLAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ rollout API
     def reset(self) -> None:
-        """Start an episode: empty the frame buffer, the memory bank and the action queue."""
-        self._frames: dict[int, dict] = {}  # step -> {"image", "tokens"} of past frames
-        self._t = 0  # the step of the next observation
-        self._queue: deque = deque()
-        self._bank = MemoryBank(self.config.memory_length) if self.config.variant == "memory" else None
-        self.last_chunk: np.ndarray | None = None  # the whole (H, d_a) chunk last planned by select_action
+        """Start an episode: a fresh ``Rollout`` (frame buffer, memory bank, action queue)."""
+        self.rollout = self.new_rollout()
+
+    def new_rollout(self) -> "Rollout":
+        """The empty state of one episode; ``select_actions`` steps many of them at once."""
+        return Rollout(MemoryBank(self.config.memory_length) if self.config.variant == "memory" else None)
+
+    @property
+    def last_chunk(self) -> np.ndarray | None:
+        """The whole (H, d_a) chunk last planned by ``select_action``."""
+        return self.rollout.last_chunk
 
     def queue_empty(self) -> bool:
         """True if the next select_action plans a new chunk."""
-        return not self._queue
+        return not self.rollout.queue
 
     @property
     def history_ablation(self) -> str:
@@ -1499,33 +1516,40 @@ class IntentVLAPolicy(nn.Module):
             raise bad_value("history_ablation", mode, HISTORY_ABLATIONS)
         self._history_ablation = mode
 
-    def _observe(self, obs: dict) -> dict:
-        if not isinstance(obs, dict) or "image" not in obs or "proprio" not in obs:
-            raise ValueError(f"obs: got {type(obs).__name__} with keys "
-                             f"{sorted(obs) if isinstance(obs, dict) else '-'}; accepted: a dict with 'image' and 'proprio'")
-        image = obs["image"] if isinstance(obs["image"], Tensor) else np.asarray(obs["image"])
-        instruction = obs.get("instruction", self.instruction)
-        if not isinstance(instruction, str):
-            raise bad_value("obs['instruction']", instruction, f"a string (or no key: {self.instruction!r})")
-        frame = {"image": self.prepare_images(image[None], "obs['image']")[0],
-                 "proprio": self._vector(obs["proprio"], "obs['proprio']", (self.config.proprio_dim,), PROPRIO_BOUND),
-                 "instruction": instruction, "intent": obs.get("intent")}
-        if self.config.variant == "oracle" and frame["intent"] is None:
-            raise ValueError("the oracle variant needs obs['intent'] (the true intent id)")
+    def _observe(self, observations: list) -> list[dict]:
+        """Checked frames of env observations; the per-frame history tokens of all of them come
+        from one encoder call (each frame is encoded once and reused by every later window)."""
+        frames = []
+        for obs in observations:
+            if not isinstance(obs, dict) or "image" not in obs or "proprio" not in obs:
+                raise ValueError(f"obs: got {type(obs).__name__} with keys "
+                                 f"{sorted(obs) if isinstance(obs, dict) else '-'}; accepted: a dict with 'image' and 'proprio'")
+            image = obs["image"] if isinstance(obs["image"], Tensor) else np.asarray(obs["image"])
+            instruction = obs.get("instruction", self.instruction)
+            if not isinstance(instruction, str):
+                raise bad_value("obs['instruction']", instruction, f"a string (or no key: {self.instruction!r})")
+            frame = {"image": self.prepare_images(image[None], "obs['image']")[0],
+                     "proprio": self._vector(obs["proprio"], "obs['proprio']", (self.config.proprio_dim,), PROPRIO_BOUND),
+                     "instruction": instruction, "intent": obs.get("intent")}
+            if self.config.variant == "oracle" and frame["intent"] is None:
+                raise ValueError("the oracle variant needs obs['intent'] (the true intent id)")
+            frames.append(frame)
         enc = self.model.history_encoder
         if enc is not None and is_per_frame(enc):
-            with self.autocast():  # once per frame, reused by every later window
-                frame["tokens"] = enc.encode_frames(frame["image"][None])[0].float()
-        return frame
+            with self.autocast():
+                tokens = enc.encode_frames(torch.stack([f["image"] for f in frames])).float()
+            for frame, tok in zip(frames, tokens):
+                frame["tokens"] = tok
+        return frames
 
-    def _inference_batch(self, frame: dict) -> dict:
-        """A batch of one for the current step t = self._t from the buffer plus ``frame``."""
-        t, cfg = self._t, self.config
+    def _inference_batch(self, frame: dict, rollout: "Rollout") -> dict:
+        """A batch of one for the rollout's current step t from its buffer plus ``frame``."""
+        t, cfg = rollout.t, self.config
         batch = {"image": frame["image"][None], "proprio": frame["proprio"][None],
                  "instruction_ids": self.tokenize([frame["instruction"]])}
         window, ablation = cfg.variant_window(), self.history_ablation
         if window is not None:
-            frames = [self._frames[s] if s < t else frame for s in window.steps(t)[0]]
+            frames = [rollout.frames[s] if s < t else frame for s in window.steps(t)[0]]
             if ablation == "shuffle":
                 frames = [frames[i] for i in torch.randperm(len(frames)).tolist()]
             elif ablation == "blank":
@@ -1533,7 +1557,7 @@ class IntentVLAPolicy(nn.Module):
             key = "history_tokens" if cfg.variant in HISTORY_VARIANTS and "tokens" in frame else "history_images"
             batch[key] = torch.stack([f["tokens" if key == "history_tokens" else "image"] for f in frames])[None]
         if cfg.variant == "memory":
-            tokens, age, empty = self._bank.read(t, frame["tokens"])
+            tokens, age, empty = rollout.bank.read(t, frame["tokens"])
             n = int((~empty).sum())
             if ablation == "shuffle":
                 tokens = torch.cat([tokens[:n][torch.randperm(n)], tokens[n:]])
@@ -1544,34 +1568,59 @@ class IntentVLAPolicy(nn.Module):
             batch["intent"] = torch.tensor([int(frame["intent"])])
         return batch
 
-    def _remember(self, frame: dict) -> None:
-        self._frames[self._t] = frame
-        if self._bank is not None:
-            self._bank.add(frame["tokens"], self._t)
-        self._t += 1
+    def _remember(self, frame: dict, rollout: "Rollout") -> None:
+        rollout.frames[rollout.t] = frame
+        if rollout.bank is not None:
+            rollout.bank.add(frame["tokens"], rollout.t)
+        rollout.t += 1
         window = self.config.variant_window()
-        oldest = self._t - (window.max_back if window is not None else 0)
-        for s in [s for s in self._frames if s < oldest]:  # no window reaches back further
-            del self._frames[s]
+        oldest = rollout.t - (window.max_back if window is not None else 0)
+        for s in [s for s in rollout.frames if s < oldest]:  # no window reaches back further
+            del rollout.frames[s]
 
     @torch.no_grad()
     def select_action(self, obs: dict) -> np.ndarray:
         """One env observation -> one action (d_a,). Predicts a chunk of H when the queue is
         empty (kept whole in ``last_chunk``) and executes its first r = n_action_steps actions
         before replanning."""
-        frame = self._observe(obs)
-        if not self._queue:
-            self.last_chunk = self.generate_chunks(self._inference_batch(frame), 1)[0, 0].cpu().numpy()
-            self._queue.extend(self.last_chunk[: self.config.n_action_steps])
-        self._remember(frame)
-        return self._queue.popleft().astype(np.float32)
+        return self.select_actions([obs], [self.rollout])[0]
+
+    @torch.no_grad()
+    def select_actions(self, observations: list, rollouts: list) -> list[np.ndarray]:
+        """``select_action`` for several episodes at once, each with its own ``Rollout``
+        (``new_rollout``): the episodes that replan now share one ``generate_chunks`` call, so
+        closed-loop evaluation runs all its episodes in one forward pass per step. For one
+        episode it draws the same random numbers as ``select_action``."""
+        if len(observations) != len(rollouts):
+            raise ValueError(f"{len(observations)} observations and {len(rollouts)} rollouts; accepted: one each")
+        frames = self._observe(observations)
+        planning = [i for i, r in enumerate(rollouts) if not r.queue]
+        if planning:
+            parts = [self._inference_batch(frames[i], rollouts[i]) for i in planning]
+            batch = {k: torch.cat([b[k] for b in parts]) for k in parts[0]}
+            chunks = self.generate_chunks(batch, 1)[:, 0].cpu().numpy()
+            for i, chunk in zip(planning, chunks):
+                rollouts[i].last_chunk = chunk
+                rollouts[i].queue.extend(chunk[: self.config.n_action_steps])
+        actions = []
+        for frame, rollout in zip(frames, rollouts):
+            self._remember(frame, rollout)
+            actions.append(rollout.queue.popleft().astype(np.float32))
+        return actions
 
     @torch.no_grad()
     def sample_chunks(self, obs: dict, n: int) -> np.ndarray:
         """n independent chunks (n, H, d_a) for the current buffer plus ``obs``, leaving the
         buffer, the bank and the queue unchanged; reproducible under torch.manual_seed."""
-        frame = self._observe(obs)
-        return self.generate_chunks(self._inference_batch(frame), n)[0].cpu().numpy().astype(np.float32)
+        return self.sample_chunks_batch([obs], [self.rollout], n)[0]
+
+    @torch.no_grad()
+    def sample_chunks_batch(self, observations: list, rollouts: list, n: int) -> np.ndarray:
+        """``sample_chunks`` for several episodes in one call: (episodes, n, H, d_a)."""
+        frames = self._observe(observations)
+        parts = [self._inference_batch(f, r) for f, r in zip(frames, rollouts)]
+        batch = {k: torch.cat([b[k] for b in parts]) for k in parts[0]}
+        return self.generate_chunks(batch, n).cpu().numpy().astype(np.float32)
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, directory) -> None:

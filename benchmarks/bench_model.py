@@ -96,7 +96,7 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
         times.append(time.perf_counter() - t0)
     peak = _status_kib("VmHWM") if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with torch.no_grad():  # the context C_t the action head reads, for the table
-        context_tokens = policy.model.encode_context(policy.model_batch(policy._inference_batch(policy._observe(obs[20]))))[0].shape[1]
+        context_tokens = policy.model.encode_context(policy.model_batch(policy._inference_batch(policy._observe([obs[20]])[0], policy.rollout)))[0].shape[1]
     return {"median_ms": 1000 * float(np.median(times)), "p10_ms": 1000 * float(np.percentile(times, 10)),
             "p90_ms": 1000 * float(np.percentile(times, 90)), "peak_mib": (peak - base_rss) / 1024,
             "peak_reset": reset, "context_tokens": context_tokens,

@@ -130,8 +130,8 @@ def test_select_action_sees_the_training_history(variant, window):
     policy, data, demos = build(variant, history_window=window)
     policy.reset()
     for t in range(10):
-        frame = policy._observe(obs_of(demos, t))
-        live, train = policy._inference_batch(frame), data.batch(torch.tensor([t]))
+        frame = policy._observe([obs_of(demos, t)])[0]
+        live, train = policy._inference_batch(frame, policy.rollout), data.batch(torch.tensor([t]))
         keys = [k for k in ("history_tokens", "history_images", "memory_tokens", "memory_age", "memory_mask") if k in train]
         assert keys
         for k in keys:
@@ -408,14 +408,46 @@ def test_sample_chunks_is_reproducible_and_side_effect_free():
     policy.reset()
     for t in range(3):
         policy.select_action(obs_of(demos, t))
-    state = (dict(policy._frames), policy._t, list(policy._queue))
+    r = policy.rollout
+    state = (dict(r.frames), r.t, list(r.queue))
     torch.manual_seed(3)
     a = policy.sample_chunks(obs_of(demos, 3), 5)
     torch.manual_seed(3)
     b = policy.sample_chunks(obs_of(demos, 3), 5)
     assert np.array_equal(a, b) and not np.allclose(a[0], a[1])  # reproducible, n independent draws
-    assert (policy._frames.keys(), policy._t) == (state[0].keys(), state[1])
-    assert all(np.array_equal(x, y) for x, y in zip(policy._queue, state[2])) and len(policy._queue) == len(state[2])
+    assert (r.frames.keys(), r.t) == (state[0].keys(), state[1])
+    assert all(np.array_equal(x, y) for x, y in zip(r.queue, state[2])) and len(r.queue) == len(state[2])
+
+
+@pytest.mark.parametrize("variant", ["intent", "memory", "raw_uniform", "oracle"])
+def test_select_actions_keeps_each_episode_its_own_history(variant):
+    """Batched rollouts: after every step, what each episode would feed the model equals what
+    it feeds when stepped alone, and one episode in a batch of one draws select_action's chunks."""
+    policy, _, demos = build(variant)
+    starts = [0, 3, 7]
+    obs = lambda t: {**obs_of(demos, t), "intent": 1}  # noqa: E731  (the oracle reads it)
+    together = [policy.new_rollout() for _ in starts]
+    alone = [policy.new_rollout() for _ in starts]
+    for step in range(6):
+        policy.select_actions([obs(s + step) for s in starts], together)
+        for s, r in zip(starts, alone):
+            policy.select_actions([obs(s + step)], [r])
+        for s, r1, r2 in zip(starts, together, alone):
+            frame = policy._observe([obs(s + step + 1)])[0]
+            torch.manual_seed(0)
+            b1 = policy._inference_batch(frame, r1)
+            torch.manual_seed(0)
+            b2 = policy._inference_batch(frame, r2)
+            assert b1.keys() == b2.keys() and (r1.t, len(r1.queue)) == (r2.t, len(r2.queue))
+            for k in b1:
+                torch.testing.assert_close(b1[k], b2[k], msg=f"{k} at step {step}")
+    policy.reset()
+    torch.manual_seed(5)
+    one = [policy.select_action(obs(t)) for t in range(6)]
+    r = policy.new_rollout()
+    torch.manual_seed(5)
+    batch_of_one = [policy.select_actions([obs(t)], [r])[0] for t in range(6)]
+    assert all(np.array_equal(x, y) for x, y in zip(one, batch_of_one))
 
 
 def test_action_queue_replans_every_r_steps():
