@@ -88,6 +88,10 @@ DEMO_FORMAT_VERSION = 4
 # also puts more than one open-gripper frame into the history that tells the legs apart.
 EXPERT_PAUSE_STEPS = 3
 GEOMETRY_DIM = 13  # length of AliasedTableEnv.geometry(), the geometry pretraining's target
+ACTION_LAYOUT = {  # gripper count -> the meaning of the action values (and of the proprio)
+    1: "[target_x, target_y, grip]",
+    2: "[left_x, left_y, left_grip, right_x, right_y, right_grip]",
+}
 NAMESPACE = "IntentVLAMini"
 PRESENTATION = ("draw_strip_cell", "draw_filmstrip", "main")  # left out of the code version
 
@@ -295,6 +299,9 @@ class AliasedTableEnv(gym.Env):
     place_style = "pad"
     intent_option: str | None = None  # the reset option that fixes the intent in a layout
     grasp_while_holding = False  # the expert closes the gripper during its cue-lag hold
+    n_grippers = 1  # each gripper takes 3 action values and shows 3 proprio values
+    object_half = (BLOCK_HALF, BLOCK_HALF)  # half sizes (x, y) of the object's box
+    grasp_offsets = ((0.0, 0.0),)  # points on the object (its frame) a gripper can hold
 
     def __init__(self, render_mode: str | None = None, image_size: int = DEFAULT_IMAGE_SIZE,
                  render_size: int = 256, cue_lag: int | None = None):
@@ -311,13 +318,13 @@ class AliasedTableEnv(gym.Env):
         self.render_mode = render_mode
         self.image_size = int(image_size)
         self.render_size = int(render_size)
-        s = self.image_size
+        s, n = self.image_size, self.n_grippers
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (s, s, 3), np.uint8),
-            "proprio": spaces.Box(np.array([-1, -1, 0], np.float32),
-                                  np.array([1, 1, 1], np.float32), dtype=np.float32),
+            "proprio": spaces.Box(np.array([-1, -1, 0] * n, np.float32),
+                                  np.array([1, 1, 1] * n, np.float32), dtype=np.float32),
         })
-        self.action_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (3 * n,), np.float32)
         self._space: pymunk.Space | None = None
         self._backgrounds: dict[int, np.ndarray] = {}
 
@@ -339,9 +346,8 @@ class AliasedTableEnv(gym.Env):
                 raise ValueError(f"start_place={k!r}; accepted: an integer 0..{len(self.places) - 1}")
             start = int(k)
         self.start_place = start
-        agent_xy = self._agent_start(rng)
-        self._build_space(agent_xy, self.places[start])
-        self.gripper_closed = False
+        self._build_space(self._agent_start(rng), self.places[start])
+        self.grippers_closed = [False] * self.n_grippers
         self.elapsed = 0
         self.rested_on = np.zeros(len(self.places), dtype=np.int64)  # consecutive rest steps
         self.hold_steps = 0  # frames so far of the stretch that hides the cue (CUE_LAG_NOTE)
@@ -351,7 +357,8 @@ class AliasedTableEnv(gym.Env):
         return self._observation(), self._info()
 
     def _agent_start(self, rng: np.random.Generator) -> np.ndarray:
-        """Where the gripper starts: anywhere on the table (multi-goal tasks: a fixed pose)."""
+        """Where the gripper starts: anywhere on the table (multi-goal tasks: a fixed pose);
+        (n_grippers, 2) or (2,) for one gripper."""
         return rng.uniform(-AGENT_LIMIT, AGENT_LIMIT, size=2)
 
     def _build_space(self, agent_xy: np.ndarray, object_xy: np.ndarray) -> None:
@@ -364,41 +371,50 @@ class AliasedTableEnv(gym.Env):
             space.add(seg)
         # The gripper hovers above the table: a kinematic body with no collision shape, so it
         # never pushes objects; it moves them only through the grasp joint.
-        self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-        self.agent.position = tuple(map(float, agent_xy))
+        self.agents = []
+        for xy in np.reshape(agent_xy, (self.n_grippers, 2)):
+            body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            body.position = tuple(map(float, xy))
+            self.agents.append(body)
+        self.agent = self.agents[0]  # the gripper of a one-gripper task (bimanual: the left one)
         # The object: mass 1 and an infinite moment, so it slides but never spins (its drawn
         # square would otherwise reveal how it was carried).
         self.obj = pymunk.Body(1.0, float("inf"))
         self.obj.position = tuple(map(float, object_xy))
-        box = pymunk.Poly.create_box(self.obj, (2 * BLOCK_HALF, 2 * BLOCK_HALF))
+        box = pymunk.Poly.create_box(self.obj, tuple(2 * h for h in self.object_half))
         box.friction = 0.5
-        space.add(self.agent, self.obj, box)
+        space.add(*self.agents, self.obj, box)
         self._space = space
-        self.joint: pymunk.PivotJoint | None = None
+        self.joints: list[pymunk.PivotJoint | None] = [None] * self.n_grippers
 
     # --- stepping -------------------------------------------------------------------------
     def step(self, action):
         if self._space is None:
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action, dtype=np.float64).reshape(-1)
-        if action.shape != (3,):
-            raise ValueError(f"action has shape {action.shape}; accepted: (3,) = "
-                             "[target_x, target_y, grip]")
+        dim = self.action_space.shape[0]
+        if action.shape != (dim,):
+            raise ValueError(f"action has shape {action.shape}; accepted: ({dim},) = "
+                             + ACTION_LAYOUT[self.n_grippers])
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action {action.tolist()} is not finite; accepted: finite values "
                              "in [-1, 1] (larger ones are clipped)")
-        action = np.clip(action, -1.0, 1.0)
-        self._set_gripper(action[2] > 0)
-        pos = np.array(self.agent.position)
-        delta = move_toward(pos, action[:2])
-        self.agent.velocity = tuple(delta / CONTROL_DT)
+        action = np.clip(action, -1.0, 1.0).reshape(self.n_grippers, 3)
+        moves = []
+        for k, (body, a) in enumerate(zip(self.agents, action)):
+            self._set_gripper(a[2] > 0, k)
+            pos = np.array(body.position)
+            delta = move_toward(pos, self._confine(k, a[:2]))
+            body.velocity = tuple(delta / CONTROL_DT)
+            moves.append((pos, delta, a[:2]))
         h = CONTROL_DT / PHYSICS_SUBSTEPS
         for _ in range(PHYSICS_SUBSTEPS):
             self._space.step(h)
         # The gripper stops at the end of each control step, and so does what it holds
         # (otherwise a released object would slide on with the carrying speed).
-        self.agent.velocity = (0.0, 0.0)
-        self.agent.position = tuple(pos + delta)  # remove float drift of the integration
+        for k, (body, (pos, delta, target)) in enumerate(zip(self.agents, moves)):
+            body.velocity = (0.0, 0.0)
+            body.position = tuple(self._arrival(k, pos, delta, target))
         if self.holding:
             self.obj.velocity = (0.0, 0.0)
         self.elapsed += 1
@@ -409,26 +425,46 @@ class AliasedTableEnv(gym.Env):
         truncated = not success and self.elapsed >= self.max_episode_steps
         return self._observation(), float(success), bool(success), truncated, self._info()
 
-    def _set_gripper(self, close: bool) -> None:
-        """Open or close. A closed gripper that holds nothing grasps the object as soon as the
-        object's centre is inside its ring (closing a step early is not fatal: the gripper
-        grasps on arrival); opening releases it."""
-        if close and self.joint is None:
-            d = (self.obj.position - self.agent.position).length
-            if d <= GRASP_RADIUS:
-                # Anchors at both centres: the joint pulls the object under the gripper.
-                self.joint = pymunk.PivotJoint(self.agent, self.obj, (0, 0), (0, 0))
-                self.joint.max_force = 500.0
-                self.joint.error_bias = 0.1 ** 60  # fix 90% of the offset in 1/60 s
-                self._space.add(self.joint)
-        elif not close and self.joint is not None:
-            self._space.remove(self.joint)
-            self.joint = None
-        self.gripper_closed = bool(close)
+    def _confine(self, k: int, target: np.ndarray) -> np.ndarray:
+        """The target gripper k may head for (bimanual tasks: kept on its own half)."""
+        return target
+
+    def _arrival(self, k: int, pos: np.ndarray, delta: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Where gripper k ends the step (``pos + delta``, which also removes the float drift
+        of the integration)."""
+        return pos + delta
+
+    def _set_gripper(self, close: bool, k: int = 0) -> None:
+        """Open or close gripper k. A closed gripper that holds nothing grasps the object as
+        soon as a grasp point of the object (its centre; the roller: a handle) is inside its
+        ring (closing a step early is not fatal: the gripper grasps on arrival); opening
+        releases it."""
+        agent = self.agents[k]
+        if close and self.joints[k] is None:
+            d = [(self.obj.position + off - agent.position).length for off in self.grasp_offsets]
+            if min(d) <= GRASP_RADIUS:
+                # Anchors at the gripper's centre and the grasp point: the joint pulls that
+                # point under the gripper.
+                off = self.grasp_offsets[int(np.argmin(d))]
+                joint = pymunk.PivotJoint(agent, self.obj, (0, 0), off)
+                joint.max_force = 500.0
+                joint.error_bias = 0.1 ** 60  # fix 90% of the offset in 1/60 s
+                self._space.add(joint)
+                self.joints[k] = joint
+        elif not close and self.joints[k] is not None:
+            self._space.remove(self.joints[k])
+            self.joints[k] = None
+        self.grippers_closed[k] = bool(close)
 
     @property
     def holding(self) -> bool:
-        return self.joint is not None
+        """Whether any gripper holds the object."""
+        return any(j is not None for j in self.joints)
+
+    @property
+    def gripper_closed(self) -> bool:
+        """Whether the (first) gripper is closed."""
+        return self.grippers_closed[0]
 
     def _update_rest(self) -> None:
         """Count, for every place, the consecutive steps the released object rests on it."""
@@ -523,12 +559,16 @@ class AliasedTableEnv(gym.Env):
             self._draw_fixtures(self._backgrounds[size])
         img = self._backgrounds[size].copy()
         self._draw_cue(img)
+        self._draw_object(img)
+        for body, closed in zip(self.agents, self.grippers_closed):
+            ax, ay = body.position
+            rgb = AGENT_CLOSED_RGB if closed else AGENT_OPEN_RGB
+            draw_ring(img, ax, ay, AGENT_RADIUS, AGENT_RING_WIDTH, rgb)
+        return np.round(img).astype(np.uint8)
+
+    def _draw_object(self, img: np.ndarray) -> None:
         ox, oy = self.obj.position
         draw_square(img, ox, oy, BLOCK_HALF, OBJECT_RGB)
-        ax, ay = self.agent.position
-        rgb = AGENT_CLOSED_RGB if self.gripper_closed else AGENT_OPEN_RGB
-        draw_ring(img, ax, ay, AGENT_RADIUS, AGENT_RING_WIDTH, rgb)
-        return np.round(img).astype(np.uint8)
 
     def _draw_fixtures(self, img: np.ndarray) -> None:
         """Static things drawn over the places (PickFlashedBlock: the two other blocks)."""
@@ -537,8 +577,8 @@ class AliasedTableEnv(gym.Env):
         """The transient cue, while it shows (multi-goal tasks), under the object."""
 
     def _observation(self) -> dict[str, np.ndarray]:
-        ax, ay = self.agent.position
-        proprio = np.array([ax, ay, float(self.gripper_closed)], np.float32)
+        proprio = np.array([v for body, closed in zip(self.agents, self.grippers_closed)
+                            for v in (*body.position, float(closed))], np.float32)
         return {"image": self._frame(self.image_size), "proprio": proprio}
 
     def _info(self) -> dict[str, Any]:
