@@ -80,6 +80,13 @@ DEFAULT_IMAGE_SIZE = 48
 CUE_START = 1  # multi-goal tasks: the first frame of the transient cue (frame 0 shows none)
 FLASH_STEPS = 2  # PickFlashedBlock: frames the marker shows (fewer than a stride of 4)
 LABEL_STEPS = 3  # InspectLabelAndPlace: frames the label shows
+# Bimanual handoff tasks (all relative to the line y = cy the three places lie on):
+HANDOFF_HOME = (0.3, 0.4)  # the grippers' homes (+-x, cy + y): where both wait at the handoff
+HANDOFF_REST = (0.3, -0.4)  # their start poses (+-x, cy + y): the receiver's pose in the first leg
+BIMANUAL_GEOMETRY_DIM = 14  # both grippers' [x, y, closed], object xy, three place centres
+SEATED_TOL = 1e-12  # the expert sets the bottle down only once it sits this exactly under the ring
+ROLLER_HALF = (0.25, 0.06)  # half length and half width of the roller
+ROLLER_HANDLE = 0.15  # the roller's two grasp points lie this far left and right of its centre
 DEMO_FORMAT_VERSION = 4
 # The expert leaves an object it released on the far place there for this many steps (the
 # release counts) before it grasps it again. With a one-step release the policy had to emit a
@@ -119,6 +126,18 @@ class TaskSpec:
     max_episode_steps: int  # 1.5 x the longest of 200 expert episodes (see STEP_LIMIT_NOTE)
     benchmark_cue_lag: int  # the cue lag AliasBench-mini measures this task at (see CUE_LAG_NOTE)
     holds: int  # stretches per expert episode that hide the cue (each lasts cue_lag steps)
+    n_grippers: int = 1  # bimanual tasks: 2 (a left and a right gripper)
+    geometry_dim: int = GEOMETRY_DIM  # length of the env's geometry() vector
+
+    @property
+    def action_dim(self) -> int:
+        """Action values: [target_x, target_y, grip] per gripper (ACTION_LAYOUT)."""
+        return 3 * self.n_grippers
+
+    @property
+    def proprio_dim(self) -> int:
+        """Proprio values: [x, y, gripper] per gripper."""
+        return 3 * self.n_grippers
 
     def step_limit(self, cue_lag: int = 1) -> int:
         """The step limit at ``cue_lag``: each of the ``holds`` stretches lengthens every
@@ -187,6 +206,15 @@ _register_spec(TaskSpec(
     "read the label and put the block on the matching pad", 2,
     ("before_cue", "cue", "wait", "act"), 23, benchmark_cue_lag=6, holds=1))
 
+_register_spec(TaskSpec(
+    "HandOverPillBottle", "bimanual", "hand the bottle over to the other side", 2,
+    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 300, benchmark_cue_lag=8,
+    holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM))
+_register_spec(TaskSpec(
+    "HandOverRoller", "bimanual", "hand the roller over to the other side", 2,
+    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 300, benchmark_cue_lag=8,
+    holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM))
+
 FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
 
 
@@ -238,6 +266,15 @@ def draw_square(img: np.ndarray, cx: float, cy: float, half: float, rgb: np.ndar
     rows, cols = _bbox(size, cx, cy, half)
     gx, gy = _pixel_grid(size)
     d = half - np.maximum(np.abs(gx[:, cols] - cx), np.abs(gy[rows, :] - cy))
+    _paint(img, rows, cols, _coverage(d, size), rgb)
+
+
+def draw_rect(img: np.ndarray, cx: float, cy: float, half_x: float, half_y: float,
+              rgb: np.ndarray) -> None:
+    size = img.shape[0]
+    rows, cols = _bbox(size, cx, cy, max(half_x, half_y))
+    gx, gy = _pixel_grid(size)
+    d = np.minimum(half_x - np.abs(gx[:, cols] - cx), half_y - np.abs(gy[rows, :] - cy))
     _paint(img, rows, cols, _coverage(d, size), rgb)
 
 
@@ -988,9 +1025,272 @@ class InspectLabelAndPlaceEnv(_TransientCueEnv):
         return bool(self.rested_on[0 if self.label == 0 else 2] > 0)
 
 
+class _HandoffEnv(AliasedTableEnv):
+    """Bimanual handoff tasks: two identically drawn grippers hand the object across the
+    centre line x = 0 (M = 2). intent = the handoff direction: 0 = left to right (the object
+    starts on the left pad, the left gripper is the source, the right one the receiver),
+    1 = right to left.
+
+    The layout is mirror-symmetric about x = 0: three places on one horizontal line y = cy,
+    the outer pads at (-X, cy) and (X, cy), the centre pad at (0, cy); each gripper starts at
+    its rest pose below the line (HANDOFF_REST) and waits at its home above it (HANDOFF_HOME).
+    The left gripper's targets are kept at x <= 0, the right one's at x >= 0 (each works its
+    own half), and a gripper that comes within one step of its target ends exactly there, so
+    that mirror-image moves end in the same poses bit for bit (``pos + (goal - pos)`` may
+    miss ``goal`` by a rounding step).
+
+    The handoff: both grippers at home, open, the object at the centre, nothing else on the
+    table that remembers which side it came from (no colour, no counter). Those wait frames
+    are the same for both directions, pixels and proprio; the expert waits there ``cue_lag``
+    frames (the cue lag), then the receiver goes on. Outside the wait the frames tell the
+    directions apart: in the first leg the idle gripper is at rest, in the second at home.
+    ``options={"direction": d}`` fixes the direction (the layout still comes from the seed)."""
+
+    n_grippers = 2
+    intent_option = "direction"
+    _hold_resets_on_release = False  # one handoff per episode, so one wait
+
+    def reset(self, *, seed=None, options=None):
+        options = dict(options or {})
+        direction = options.pop("direction", None)
+        if direction is not None and (isinstance(direction, bool) or direction not in (0, 1)):
+            raise ValueError(f"direction={direction!r}; accepted: 0 (left to right) or 1 (right to left)")
+        self._forced_direction = direction
+        return super().reset(seed=seed, options=options)
+
+    def _sample_layout(self, rng):
+        cy = rng.uniform(-0.2, 0.2)
+        x = rng.uniform(0.5, 0.6)
+        self.direction = int(rng.integers(2))
+        if self._forced_direction is not None:
+            self.direction = int(self._forced_direction)
+        side = np.array([[-1.0, 1.0], [1.0, 1.0]])  # left, right: mirror images about x = 0
+        self.homes = side * HANDOFF_HOME + [0.0, cy]
+        self.rests = side * HANDOFF_REST + [0.0, cy]
+        return np.array([[-x, cy], [0.0, cy], [x, cy]]), 2 * self.direction
+
+    def _agent_start(self, rng):
+        return self.rests.copy()
+
+    def _confine(self, k, target):
+        lo, hi = (-1.0, 0.0) if k == 0 else (0.0, 1.0)
+        return np.array([min(max(target[0], lo), hi), target[1]])
+
+    def _arrival(self, k, pos, delta, target):
+        goal = np.clip(self._confine(k, target), -AGENT_LIMIT, AGENT_LIMIT)
+        return goal if np.hypot(*(goal - pos)) <= MAX_SPEED else pos + delta
+
+    def _init_progress(self):
+        self.handed_over = False  # the source has passed the object on (set by each task)
+
+    @property
+    def source(self) -> int:
+        """The gripper that brings the object to the centre (0: left)."""
+        return self.direction
+
+    def current_intent(self):
+        return self.direction
+
+    def intent_destinations(self):
+        return self.places[[2, 0]]  # left to right ends on the right pad
+
+    def next_destination(self):
+        return self.intent_destinations()[self.direction] if self.handed_over else self.places[1]
+
+    def _is_success(self):
+        return bool(self.handed_over and self.rested_on[2 - 2 * self.direction] > 0)
+
+    def _waiting_pose(self) -> bool:
+        """Whether the scene is in the handoff pose the expert waits in."""
+        raise NotImplementedError
+
+    def _in_hold(self):
+        return self.handed_over and not self.hold_done and self._waiting_pose()
+
+    def _alias_count(self):
+        return 2 if self._waiting_pose() else 1
+
+    def _holders(self) -> list[int]:
+        return [k for k, j in enumerate(self.joints) if j is not None]
+
+    def _phase(self):
+        if not self.handed_over:
+            return int(self.holding)
+        return 3 if len(self._holders()) == 1 else 2
+
+    def _at(self, k: int, point) -> bool:
+        return bool(np.hypot(*(np.array(self.agents[k].position) - point)) < AT_TOL)
+
+    def scripted_action(self) -> np.ndarray:
+        """The expert's action (``expert_action`` calls it)."""
+        raise NotImplementedError
+
+    def geometry(self) -> np.ndarray:
+        """(14,) float32 (``BIMANUAL_GEOMETRY_DIM``), a function of the frame alone: each
+        gripper's [x, y, closed] (left first), object xy, the three place centres from left to
+        right. Longer than the one-gripper tasks' 13: a policy is trained on one action space,
+        so one run never mixes the two layouts."""
+        grippers = [v for b, c in zip(self.agents, self.grippers_closed) for v in (*b.position, float(c))]
+        return np.array([*grippers, *self.obj.position, *self.places.reshape(-1)], np.float32)
+
+    def chunk_intent(self, actions) -> int:
+        """Which direction a proposed chunk (H, 6) hands the object in, judged from the true
+        state now. Both grippers replay the chunk through the controller (``move_toward``,
+        each kept on its half; no physics: a held object moves with its holder). The first
+        decisive event names the intent: gripper k grasps the object from an outer pad (k is
+        the source: intent k) or anywhere else (k is the receiver: intent 1 - k); k lets go
+        while the other gripper holds it (k is the source: intent k); k sets it down on the
+        centre pad (intent k) or on an outer pad (that pad's intent). Otherwise, at the chunk's
+        end: a gripper carrying it alone toward the intent destination it approached most, or,
+        with nothing held, the gripper that got closest to the object (the source before the
+        handoff, the receiver after it), each by more than 0.02 table units. -1: none."""
+        actions = self._checked_chunk(actions).reshape(len(actions), 2, 3)
+        pos = np.array([b.position for b in self.agents])
+        obj = np.array(self.obj.position)
+        holders = set(self._holders())
+        offsets = np.array(self.grasp_offsets)
+        on_outer = lambda p: np.abs(self.places[[0, 2]] - p).max(axis=1).min() <= REST_TOL  # noqa: E731
+        start_obj, start_pos = obj.copy(), pos.copy()
+        for a in actions:
+            for k in range(2):
+                close = a[k, 2] > 0
+                if close and k not in holders:
+                    if np.hypot(*(obj + offsets - pos[k]).T).min() <= GRASP_RADIUS:
+                        return k if not holders and on_outer(obj) else 1 - k
+                elif not close and k in holders:
+                    if len(holders) == 2:
+                        return k
+                    if np.abs(obj - self.places[1]).max() <= REST_TOL:
+                        return k
+                    off = np.abs(self.intent_destinations() - obj).max(axis=1)
+                    return int(np.argmin(off)) if off.min() <= REST_TOL else -1
+            new = pos + [move_toward(pos[k], self._confine(k, a[k, :2])) for k in range(2)]
+            if len(holders) == 1:
+                obj = obj + new[next(iter(holders))] - pos[next(iter(holders))]
+            pos = new
+        if len(holders) == 1:
+            dests = self.intent_destinations()
+            progress = np.hypot(*(start_obj - dests).T) - np.hypot(*(obj - dests).T)
+            best = int(np.argmax(progress))
+            if not self.handed_over:  # the source carrying to the centre
+                gain = np.hypot(*(start_obj - self.places[1])) - np.hypot(*(obj - self.places[1]))
+                return self.source if gain > 0.02 else -1
+            return best if progress[best] > 0.02 else -1
+        if not holders:
+            gain = np.hypot(*(start_pos - obj).T) - np.hypot(*(pos - obj).T)
+            k = int(np.argmax(gain))
+            if gain[k] > 0.02:
+                return k if not self.handed_over else 1 - k
+        return -1
+
+
+class HandOverPillBottleEnv(_HandoffEnv):
+    """The bottle starts on the left or right outer pad. The gripper of that side (the source)
+    carries it to the centre pad, sets it down once it sits exactly under its ring, and goes
+    home; then the other gripper (the receiver) goes from its rest pose to its home, and the
+    two wait there, the bottle on the centre pad (the handoff frames: the same for both
+    directions). Then the receiver takes the bottle to the opposite outer pad.
+
+    Departures (toy): the bottle is the red block of the other tasks, and the source lets go
+    only once the joint has pulled the bottle under its ring to 1e-12 (SEATED_TOL), so that
+    where it rests on the centre pad does not remember from which side it came."""
+
+    spec_name = "HandOverPillBottle"
+
+    def _update_progress(self):
+        if not self.holding and self.rested_on[1] > 0:
+            self.handed_over = True
+
+    def _waiting_pose(self):
+        return (not self.holding and self.rested_on[1] > 0 and not any(self.grippers_closed)
+                and self._at(0, self.homes[0]) and self._at(1, self.homes[1]))
+
+    def scripted_action(self):
+        s, r = self.source, 1 - self.source
+        obj = np.array(self.obj.position)
+        targets, grips = [self.rests[0], self.rests[1]], [-1.0, -1.0]
+        if not self.handed_over:  # the source fetches the bottle and sets it on the centre pad
+            if self.joints[s] is not None:
+                centre = self.places[1]
+                under = np.hypot(*(obj - np.array(self.agents[s].position)))
+                seated = self._at(s, centre) and under < SEATED_TOL
+                targets[s], grips[s] = centre, (-1.0 if seated else 1.0)
+            else:
+                targets[s], grips[s] = obj, (1.0 if self._at(s, obj) else -1.0)
+        elif not self.hold_done:  # the source goes home, then the receiver; they wait there
+            targets[s] = self.homes[s]
+            targets[r] = self.homes[r] if self._at(s, self.homes[s]) else self.rests[r]
+        else:  # the receiver takes the bottle to the far pad
+            targets[s] = self.homes[s]
+            if self.joints[r] is not None:
+                dest = self.next_destination()
+                targets[r], grips[r] = dest, (-1.0 if self._at(r, dest) else 1.0)
+            else:
+                targets[r], grips[r] = obj, (1.0 if self._at(r, obj) else -1.0)
+        return np.array([*targets[0], grips[0], *targets[1], grips[1]], np.float32)
+
+
+class HandOverRollerEnv(_HandoffEnv):
+    """A long roller starts on the left or right outer pad. The source grasps its handle on
+    its own side and carries it until its centre is on the centre line (the source at
+    -+ROLLER_HANDLE from it); the receiver comes from its rest pose and grasps the other
+    handle. Both hold it there (the handoff frames: both grippers closed in mirror-image poses
+    around the centred roller, the same for both directions) for ``cue_lag`` frames; then the
+    source lets go and goes home, and the receiver places the roller on the opposite pad.
+
+    Departure (toy): the roller is a flat bar drawn from above that never turns, held at two
+    fixed grasp points (pymunk pivot joints on both handles during the handoff)."""
+
+    spec_name = "HandOverRoller"
+    object_half = ROLLER_HALF
+    grasp_offsets = ((-ROLLER_HANDLE, 0.0), (ROLLER_HANDLE, 0.0))  # the left, the right handle
+
+    def _draw_object(self, img):
+        ox, oy = self.obj.position
+        draw_rect(img, ox, oy, *ROLLER_HALF, OBJECT_RGB)
+
+    def handoff_pose(self, k: int) -> np.ndarray:
+        """Where gripper k holds the roller at the handoff (its handle, the roller centred)."""
+        return np.array([(2 * k - 1) * ROLLER_HANDLE, self.places[1][1]])
+
+    def _update_progress(self):
+        if len(self._holders()) == 2:
+            self.handed_over = True
+
+    def _waiting_pose(self):
+        return len(self._holders()) == 2 and self._at(0, self.handoff_pose(0)) and \
+            self._at(1, self.handoff_pose(1))
+
+    def scripted_action(self):
+        s, r = self.source, 1 - self.source
+        obj = np.array(self.obj.position)
+        targets, grips = [self.rests[0], self.rests[1]], [-1.0, -1.0]
+        if not self.handed_over:
+            if self.joints[s] is None:  # the source reaches its handle
+                handle = obj + self.grasp_offsets[s]
+                targets[s], grips[s] = handle, (1.0 if self._at(s, handle) else -1.0)
+            else:  # carries the roller to the centre line; then the receiver comes
+                targets[s], grips[s] = self.handoff_pose(s), 1.0
+                if self._at(s, self.handoff_pose(s)):
+                    targets[r] = self.handoff_pose(r)
+                    grips[r] = 1.0 if self._at(r, self.handoff_pose(r)) else -1.0
+        elif not self.hold_done:  # both hold it still
+            targets, grips = [self.handoff_pose(0), self.handoff_pose(1)], [1.0, 1.0]
+        else:  # the source lets go and goes home; the receiver places the roller
+            targets[s] = self.homes[s]
+            if self.joints[r] is not None:
+                goal = self.next_destination() + self.grasp_offsets[r]
+                targets[r], grips[r] = goal, (-1.0 if self._at(r, goal) else 1.0)
+            else:
+                handle = obj + self.grasp_offsets[r]
+                targets[r], grips[r] = handle, (1.0 if self._at(r, handle) else -1.0)
+        return np.array([*targets[0], grips[0], *targets[1], grips[1]], np.float32)
+
+
 ENV_CLASSES = {cls.spec_name: cls for cls in (MoveBlockOutAndBackEnv, CookAndReturnEnv,
                                               MoveBlockToOtherGridEnv, MoveBlockToOppositeGridEnv,
-                                              PickFlashedBlockEnv, InspectLabelAndPlaceEnv)}
+                                              PickFlashedBlockEnv, InspectLabelAndPlaceEnv,
+                                              HandOverPillBottleEnv, HandOverRollerEnv)}
 for _env_id, _spec in TASKS.items():
     if _env_id not in gym.registry:
         # No TimeLimit wrapper: the env truncates at TaskSpec.step_limit(cue_lag) itself.
@@ -1026,6 +1326,8 @@ def expert_action(env: gym.Env) -> np.ndarray:
     e: AliasedTableEnv = env.unwrapped
     if e._space is None:
         raise RuntimeError("expert_action: call env.reset() first (the episode has no state yet)")
+    if isinstance(e, _HandoffEnv):  # two grippers: the task's own script
+        return e.scripted_action()
     hold = e.expert_hold()
     if hold is not None:  # the stretch that makes the cue lag: stay (or go) there
         grip = 1.0 if e.holding or e.grasp_while_holding else -1.0
@@ -1044,18 +1346,18 @@ def expert_action(env: gym.Env) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- demos
-DEMO_ARRAYS = {  # name -> (dtype, trailing shape given image size s)
-    "images": (np.uint8, lambda s: (s, s, 3)),
-    "proprio": (np.float32, lambda s: (3,)),
-    "actions": (np.float32, lambda s: (3,)),
-    "episode": (np.int32, lambda s: ()),
-    "step": (np.int32, lambda s: ()),
-    "intent": (np.int8, lambda s: ()),
-    "destination": (np.int8, lambda s: ()),
-    "ambiguous": (np.bool_, lambda s: ()),
-    "num_intents": (np.int8, lambda s: ()),
-    "phase": (np.int8, lambda s: ()),
-    "geometry": (np.float32, lambda s: (GEOMETRY_DIM,)),
+DEMO_ARRAYS = {  # name -> (dtype, trailing shape given image size s and the TaskSpec)
+    "images": (np.uint8, lambda s, spec: (s, s, 3)),
+    "proprio": (np.float32, lambda s, spec: (spec.proprio_dim,)),
+    "actions": (np.float32, lambda s, spec: (spec.action_dim,)),
+    "episode": (np.int32, lambda s, spec: ()),
+    "step": (np.int32, lambda s, spec: ()),
+    "intent": (np.int8, lambda s, spec: ()),
+    "destination": (np.int8, lambda s, spec: ()),
+    "ambiguous": (np.bool_, lambda s, spec: ()),
+    "num_intents": (np.int8, lambda s, spec: ()),
+    "phase": (np.int8, lambda s, spec: ()),
+    "geometry": (np.float32, lambda s, spec: (spec.geometry_dim,)),
 }
 
 
@@ -1128,8 +1430,11 @@ class Demos:
             raise ValueError(f"{path}: missing fields {missing}")
         s = int(data["image_size"])
         n = len(data["actions"])
+        if str(data["task_id"]) not in TASKS:
+            raise ValueError(f"{path}: task {str(data['task_id'])!r} is not one of {sorted(TASKS)}")
+        spec = TASKS[str(data["task_id"])]
         for k, (dtype, shape) in DEMO_ARRAYS.items():
-            want = (n, *shape(s))
+            want = (n, *shape(s, spec))
             if data[k].shape != want or data[k].dtype != dtype:
                 raise ValueError(f"{path}: field {k!r} has shape {data[k].shape} and dtype "
                                  f"{data[k].dtype}; expected {want} and {np.dtype(dtype)}")
@@ -1245,7 +1550,9 @@ def collect_demos(task_id: str, n_episodes: int, seed: int = 0,
                 cols[k].append(rec["info"][k])
             cols["geometry"].append(rec["geometry"])
         kept += 1
-    arrays = {k: np.asarray(v, dtype=DEMO_ARRAYS[k][0]) for k, v in cols.items()}
+    spec = TASKS[task_id]
+    arrays = {k: np.asarray(v, dtype=DEMO_ARRAYS[k][0]).reshape(-1, *DEMO_ARRAYS[k][1](image_size, spec))
+              for k, v in cols.items()}
     demos = Demos(task_id=task_id, instruction=TASKS[task_id].instruction,
                   image_size=image_size, seed=seed, cache_key=key, **arrays)
     if path is not None:
