@@ -7,7 +7,7 @@ What lives here
       between agent and object, created when the gripper closes over the object and removed
       on release: the object is pulled under the gripper by the joint, never teleported.
     * A numpy rasteriser (no pygame, no OpenCV) that draws small square RGB uint8 frames.
-    * Six tasks in three of the paper's four families (AliasBench, Sec. 3 and Appendix tables):
+    * Eight tasks in the paper's four families (AliasBench, Sec. 3 and Appendix tables):
         back-and-forth (latent factor: the current phase)
             MoveBlockOutAndBack   pad A -> pad B, release, pick up again, back to A
             CookAndReturn         plate -> skillet, leave it DWELL_STEPS steps, back to plate
@@ -17,10 +17,13 @@ What lives here
         multi-goal (latent factor: a transient cue)
             PickFlashedBlock      three identical blocks, one flashes FLASH_STEPS frames (M = 3)
             InspectLabelAndPlace  a label shows LABEL_STEPS frames: left or right pad (M = 2)
-      The bimanual family is not modelled (one gripper, 3-value actions).
+        bimanual (latent factor: the handoff direction; two grippers, 6-value actions)
+            HandOverPillBottle    outer pad -> centre pad (one hand), -> opposite pad (other hand)
+            HandOverRoller        a long roller held by both hands at the centre line    (M = 2)
     * The cue lag (CUE_LAG_NOTE): ``make_env(task, cue_lag=L)`` puts a stationary stretch of
       L intent-free frames between the last frame that reveals the intent and the decision
-      that needs it; L = 1 (the default) is the original tasks, bit for bit.
+      that needs it; L = 1 (the default) is the original tasks, bit for bit. On the bimanual
+      tasks the stretch is the handoff wait.
     * Scripted experts (``expert_action``), the demo collector (``collect_demos``, ``Demos``),
       and a command line that draws a filmstrip of one expert episode.
 
@@ -33,7 +36,10 @@ Why the aliasing is real
     centred under the gripper, so a frame in mid-carry is (up to sub-pixel offsets) the same
     on the way out and on the way back, or coming from either source. The observation holds
     only the image and ``proprio = [x, y, gripper]``: no velocity, no step counter, no colour
-    that changes with the phase, and one instruction string per task for every intent.
+    that changes with the phase, and one instruction string per task for every intent. The
+    bimanual tasks are mirror-symmetric about the centre line instead: their two grippers look
+    the same, and at the handoff both wait in mirror-image poses around the centred object, so
+    those frames are the same (bit for bit) whichever side the object came from.
 
 Coordinates and actions
     The table is the square [-1, 1]^2 (y up). An action is ``[target_x, target_y, grip]`` in
@@ -42,6 +48,12 @@ Coordinates and actions
     gripper, ``grip <= 0`` opens it. Out-of-range actions are clipped; NaN or infinite actions
     raise ``ValueError``. Targets are further kept ``AGENT_LIMIT`` inside the walls, so a held
     object never touches them.
+
+    Bimanual tasks have two grippers, left (index 0) and right (index 1), each with that
+    triple: the action is ``[left_x, left_y, left_grip, right_x, right_y, right_grip]`` and
+    ``proprio = [left_x, left_y, left_gripper, right_x, right_y, right_gripper]`` (6 values
+    each, ``ACTION_LAYOUT``). The left gripper's targets are kept at x <= 0 and the right
+    one's at x >= 0: each works its own half of the table.
 """
 from __future__ import annotations
 
@@ -152,7 +164,8 @@ uncommitted policy (one that, while carrying, re-draws its destination uniformly
 plausible ones every 4 steps and otherwise acts like the expert) then still finished by
 random walk in 13-58% of episodes; with 1.5 x the longest expert episode it finishes in 3-32%
 (benchmarks/aliasing_ceiling.py: 9%, 3%, 32%, 10% of 200 held-out episodes per task, in
-TASKS order), while the expert needs at most 2/3 of the limit."""
+TASKS order), while the expert needs at most 2/3 of the limit. The multi-goal and bimanual
+limits follow the same rule (1.5 x the longest of 200 expert episodes)."""
 
 
 CUE_LAG_NOTE = """The cue lag L of a task is how many steps separate the last frame that
@@ -162,7 +175,9 @@ the newest one that tells them apart. A history window must reach back L steps (
 K >= L). The lag is realised by a stationary stretch of L frames, not by hiding anything: the
 expert holds the carried object still at a staging point on the aliased line (back-and-forth,
 crossing-path), waits at home after the flash (PickFlashedBlock) or holds the block at the
-scanner after the label has gone (InspectLabelAndPlace), then goes on. Cue lag 1 (the default)
+scanner after the label has gone (InspectLabelAndPlace), or waits at the handoff (bimanual:
+both grippers at home around the bottle on the centre pad, or both holding the centred
+roller), then goes on. Cue lag 1 (the default)
 is no stretch at all: one previous frame resolves the decision, and the four original tasks
 behave exactly as they did before the option existed."""
 
@@ -208,11 +223,11 @@ _register_spec(TaskSpec(
 
 _register_spec(TaskSpec(
     "HandOverPillBottle", "bimanual", "hand the bottle over to the other side", 2,
-    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 300, benchmark_cue_lag=8,
+    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 90, benchmark_cue_lag=8,
     holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM))
 _register_spec(TaskSpec(
     "HandOverRoller", "bimanual", "hand the roller over to the other side", 2,
-    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 300, benchmark_cue_lag=8,
+    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 56, benchmark_cue_lag=8,
     holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM))
 
 FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
