@@ -77,7 +77,8 @@ def test_benchmark_lag_is_longer_than_four_and_the_step_limit_grows_with_it(task
         env.reset(seed=0)
         n = 0
         while True:  # an open gripper that never moves: never succeeds, so it is truncated
-            _, _, term, trunc, _ = env.step(np.r_[env.unwrapped.agent.position, -1.0])
+            _, _, term, trunc, _ = env.step(np.concatenate(
+                [np.r_[body.position, -1.0] for body in env.unwrapped.agents]))
             n += 1
             if term or trunc:
                 break

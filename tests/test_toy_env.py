@@ -43,7 +43,8 @@ def test_registered_with_step_limit_and_info_keys(task_id):
             assert key in info
         assert set(obs) == {"image", "proprio"}
         assert obs["image"].shape == (48, 48, 3) and obs["image"].dtype == np.uint8
-        assert obs["proprio"].shape == (3,)  # x, y, gripper: no velocity, no counter
+        # x, y, gripper per gripper: no velocity, no counter
+        assert obs["proprio"].shape == (3 * toy_env.TASKS[task_id].n_grippers,)
         obs, _, _, _, info = env.step(env.action_space.sample())
 
 
@@ -242,7 +243,7 @@ def test_chunk_intent_reads_real_expert_chunks(task_id):
         if rec["info"]["ambiguous"] and len(window) == h and len(set(window)) == 1:
             assert env.chunk_intent(actions[t:t + h]) == intents[t], t
             checked += 1
-            if env.holding:
+            if env.holding and env.n_grippers == 1:
                 dest = env.intent_destinations()
                 for other in range(len(dest)):
                     agent = np.array(env.agent.position)
@@ -250,8 +251,9 @@ def test_chunk_intent_reads_real_expert_chunks(task_id):
                         fake = np.tile(np.r_[dest[other], 1.0], (h, 1))
                         assert env.chunk_intent(fake) == other
         env.step(rec["action"])
-    # multi-goal windows at cue lag 1: the frame before the cue and the decision frame
-    assert checked >= (2 if toy_env.TASKS[task_id].family == "multi_goal" else 5)
+    # multi-goal windows at cue lag 1: the frame before the cue and the decision frame;
+    # bimanual ones: the handoff frame
+    assert checked >= {"multi_goal": 2, "bimanual": 1}.get(toy_env.TASKS[task_id].family, 5)
 
 
 def test_chunk_intent_events():
@@ -320,21 +322,25 @@ def test_fuzz_random_and_extreme_actions():
     for task_id in TASK_IDS:
         env = toy_env.make_env(task_id)
         env.reset(seed=int(rng.integers(1 << 30)))
+        n = toy_env.TASKS[task_id].n_grippers
         for i in range(per_task):
             kind = i % 4
             if kind == 0:
-                a = rng.uniform(-1, 1, 3)
+                a = rng.uniform(-1, 1, 3 * n)
             elif kind == 1:
-                a = rng.choice([-1e6, -1.0, 1.0, 1e6], size=3)
+                a = rng.choice([-1e6, -1.0, 1.0, 1e6], size=3 * n)
             elif kind == 2:
-                a = rng.normal(0, 5, 3)
-            else:
+                a = rng.normal(0, 5, 3 * n)
+            else:  # every gripper heads for the object, toggling its grip
                 u = env.unwrapped
-                a = np.r_[np.array(u.obj.position) + rng.normal(0, 0.05, 2), rng.choice([-1, 1])]
+                a = np.concatenate([np.r_[np.array(u.obj.position) + rng.normal(0, 0.05, 2),
+                                          rng.choice([-1, 1])] for _ in range(n)])
             obs, _, term, trunc, _ = env.step(a)
             u = env.unwrapped
             assert np.isfinite(obs["proprio"]).all()
-            for body in (u.agent, u.obj):
+            if n == 2:  # each gripper stays on its own half
+                assert u.agents[0].position.x <= 0.0 <= u.agents[1].position.x
+            for body in (*u.agents, u.obj):
                 assert np.all(np.abs(np.array(body.position)) <= 1.0), body.position
             steps += 1
             if term or trunc:
@@ -436,3 +442,75 @@ def test_destination_id_names_the_visible_place_the_intent_heads_for(task_id):
             break
     if toy_env.TASKS[task_id].family == "back_and_forth":
         assert len(seen) == 2  # out and back head for the two places
+
+
+def test_no_task_has_more_places_than_the_model_has_intent_ids():
+    """The oracle's intent ids are place ids (info["destination"]), so no task may have more
+    places than train_toy's model has intent ids."""
+    import train_toy
+    limit = train_toy.toy_model_config().num_intents
+    for task_id in TASK_IDS:
+        env = toy_env.make_env(task_id)
+        env.reset(seed=0)
+        assert len(env.unwrapped.places) <= limit, task_id
+
+
+BIMANUAL = [t for t, s in toy_env.TASKS.items() if s.family == "bimanual"]
+
+
+@pytest.mark.parametrize("task_id", BIMANUAL)
+@pytest.mark.parametrize("lag", [1, 8])
+def test_bimanual_handoff_frames_are_bit_identical_for_both_directions(task_id, lag):
+    """One layout, both directions: the handoff wait starts at the same step and lasts
+    ``cue_lag`` frames; those frames are bit-identical (pixels and proprio), the only window
+    frames, and the frame before them differs; both directions succeed."""
+    for seed in range(3):
+        runs = []
+        for options in toy_env.intent_options(task_id):
+            records, success = toy_env.run_expert_episode(task_id, seed, options=options, cue_lag=lag)
+            assert success
+            runs.append(records)
+        waits = [[t for t, r in enumerate(run) if r["info"]["ambiguous"]] for run in runs]
+        assert waits[0] == waits[1] and len(waits[0]) == lag
+        assert waits[0] == list(range(waits[0][0], waits[0][0] + lag))
+        a, b = runs
+        for t in waits[0]:
+            assert a[t]["obs"]["image"].tobytes() == b[t]["obs"]["image"].tobytes()
+            assert a[t]["obs"]["proprio"].tobytes() == b[t]["obs"]["proprio"].tobytes()
+            assert a[t]["info"]["destination"] != b[t]["info"]["destination"]
+        before = waits[0][0] - 1
+        assert np.abs(_images(a[before:before + 1]) - _images(b[before:before + 1])).max() > ALIAS_TOL
+
+
+@pytest.mark.parametrize("task_id", BIMANUAL)
+def test_bimanual_chunk_intent_at_the_handoff(task_id):
+    """At the handoff frame the expert's chunk of each direction is read as that direction,
+    and the mirror-image chunk (the other gripper acting) as the other direction."""
+    for direction in (0, 1):
+        env = toy_env.make_env(task_id).unwrapped
+        env.reset(seed=2, options={"direction": direction})
+        while not env._info()["ambiguous"]:
+            env.step(toy_env.expert_action(env))
+        probe = toy_env.make_env(task_id).unwrapped
+        probe.reset(seed=2, options={"direction": direction})
+        chunk = []
+        for _ in range(env.max_episode_steps):  # the expert's next 8 actions, on a copy
+            if len(chunk) == 8 or probe._info()["is_success"]:
+                break
+            while probe.elapsed < env.elapsed:
+                probe.step(toy_env.expert_action(probe))
+            chunk.append(toy_env.expert_action(probe))
+            probe.step(chunk[-1])
+        chunk = np.stack(chunk)
+        assert env.chunk_intent(chunk) == direction
+        mirror = chunk[:, [3, 4, 5, 0, 1, 2]] * np.array([-1, 1, 1, -1, 1, 1])
+        assert env.chunk_intent(mirror) == 1 - direction
+
+
+def test_bimanual_bad_input_is_clear():
+    env = toy_env.make_env("HandOverRoller")
+    with pytest.raises(ValueError, match="direction=2; accepted: 0 .left to right. or 1"):
+        env.reset(seed=0, options={"direction": 2})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(3,\).*accepted: \(6,\) = \[left_x"):
+        env.step(np.zeros(3))
