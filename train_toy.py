@@ -148,12 +148,25 @@ class TrainConfig:
     def model_config(self, variant: str) -> ivm.IntentVLAConfig:
         """The model's config for one variant of this run. The run's tasks fix the instruction
         vocabulary, so a policy's words (and its initial weights) do not change when tasks are
-        added to the project."""
-        instructions = tuple(toy_env.TASKS[k].instruction for k in self.task_ids())
-        return dataclasses.replace(self.model, variant=variant, instructions=instructions)
+        added to the project, and their spaces fix the action, proprio and geometry sizes
+        (one policy per action space: 3 values for one gripper, 6 for the bimanual tasks)."""
+        specs = [toy_env.TASKS[k] for k in self.task_ids()]
+        self.check_one_action_space(specs)
+        return dataclasses.replace(self.model, variant=variant,
+                                   instructions=tuple(s.instruction for s in specs),
+                                   action_dim=specs[0].action_dim, proprio_dim=specs[0].proprio_dim,
+                                   geometry_dim=specs[0].geometry_dim)
+
+    @staticmethod
+    def check_one_action_space(specs) -> None:
+        """A policy has one action space: a run whose tasks differ in action size is refused."""
+        if len({s.action_dim for s in specs}) > 1:
+            sizes = ", ".join(f"{s.name}: {s.action_dim}" for s in specs)
+            raise ValueError(f"tasks with different action sizes in one run ({sizes}); accepted: "
+                             "tasks of one action size (one-gripper tasks: 3, bimanual: 6), one run each")
 
     def validate(self) -> None:
-        self.task_ids()
+        self.check_one_action_space([toy_env.TASKS[k] for k in self.task_ids()])
         for variant in self.variants():  # the model's own checks, per variant
             self.model_config(variant)
         if self.history_ablation not in ivm.HISTORY_ABLATIONS:

@@ -188,3 +188,21 @@ def test_ctrl_c_stops_at_a_step_boundary_and_the_checkpoint_resumes(tmp_path, mo
     resumed, _ = tt.train_policy("frame", dataclasses.replace(cfg, resume=True), demos)
     for k, v in full.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v, msg=k)
+
+
+def test_tiny_bimanual_run_trains_and_evaluates_six_value_policies(tmp_path, monkeypatch):
+    """One policy per action space: a bimanual run's policies act with 6 values and read 6
+    proprio values, and a tiny run of both variants trains and evaluates end to end."""
+    monkeypatch.chdir(tmp_path)
+    cfg = tiny(tmp_path, tasks="HandOverRoller", steps=3, eval_every=3)
+    model = cfg.model_config("intent")
+    assert (model.action_dim, model.proprio_dim, model.geometry_dim) == (6, 6, tt.toy_env.BIMANUAL_GEOMETRY_DIM)
+    records = tt.run(cfg)
+    assert {r["policy"] for r in records} == {"frame", "intent"}
+    assert all(r["n_episodes"] == 2 and 0.0 <= r["success_rate"] <= 1.0 for r in records)
+
+
+def test_a_run_mixing_action_sizes_is_refused():
+    cfg = tt.TrainConfig(tasks="MoveBlockToOtherGrid,HandOverRoller")
+    with pytest.raises(ValueError, match=r"different action sizes.*MoveBlockToOtherGrid: 3, HandOverRoller: 6"):
+        cfg.validate()
