@@ -8,10 +8,12 @@ line between z and another place (the expert carries along such lines both ways)
 the two-place tasks, and two (a diagonal) or four (at the exact centre) on the 2x2 grid. In
 CookAndReturn's dwell the frame does not tell whether the item has cooked: there it draws
 "wait" or "take it back" at every decision. On multi-goal tasks it draws the block (or pad)
-among all M while the frame is ambiguous and fails on a wrong draw. It prints, per task, the success rate with a
+among all M while the frame is ambiguous and fails on a wrong draw; on bimanual tasks it draws
+the handoff direction during the handoff wait the same way (a wrong draw sends the wrong gripper
+to the object). It prints, per task, the success rate with a
 Wilson 95% interval within the task's step limit, and the switch probability 1 - 1/M.
 
-    python benchmarks/aliasing_ceiling.py [--episodes 200] [--n-action-steps 4] [--seed 0]
+    python benchmarks/aliasing_ceiling.py [--episodes 200] [--n-action-steps 4] [--seed 0] [--tasks all]
 """
 from __future__ import annotations
 
@@ -53,11 +55,12 @@ def run_expert_to_the_end(env, info) -> bool:
     return bool(info["is_success"])
 
 
-def uncommitted_multi_goal_episode(env, n_action_steps: int, rng: np.random.Generator) -> bool:
-    """Multi-goal tasks: while the frame is ambiguous (the wait before and after the cue) the
-    policy re-draws an intent uniformly at every decision; when the expert would go on, it
-    goes for the drawn one. A wrong draw fails: the frame then shows a carry (or a grasp) the
-    demos always finish, so nothing sends the policy back (the episode is counted lost)."""
+def uncommitted_wait_episode(env, n_action_steps: int, rng: np.random.Generator) -> bool:
+    """Multi-goal and bimanual tasks: while the frame is ambiguous (the wait before and after
+    the cue; the handoff wait) the policy re-draws an intent uniformly at every decision; when
+    the expert would go on, it goes for the drawn one. A wrong draw fails: the frame then shows
+    a carry (or a grasp) the demos always finish, so nothing sends the policy back (the episode
+    is counted lost)."""
     u = env.unwrapped
     drawn, info = None, u._info()
     for t in range(u.max_episode_steps):
@@ -77,8 +80,8 @@ def uncommitted_episode(task_id: str, seed: int, n_action_steps: int, rng: np.ra
     env = toy_env.make_env(task_id)
     env.reset(seed=seed)
     u = env.unwrapped
-    if u.task.family == "multi_goal":
-        return uncommitted_multi_goal_episode(env, n_action_steps, rng)
+    if u.task.family in ("multi_goal", "bimanual"):
+        return uncommitted_wait_episode(env, n_action_steps, rng)
     dest, waiting = None, None
     for t in range(toy_env.TASKS[task_id].max_episode_steps):
         expert = toy_env.expert_action(env)
@@ -107,11 +110,15 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=200, help="episodes per task")
     parser.add_argument("--n-action-steps", type=int, default=4, help="r, steps between decisions (as the policies' n_action_steps)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes and draws")
+    parser.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
     args = parser.parse_args(argv)
+    tasks = list(toy_env.TASKS) if args.tasks == "all" else [
+        toy_env.resolve_task(t.strip()) for t in args.tasks.split(",")]
     rng = np.random.default_rng(args.seed)
     print(f"uncommitted expert, r = {args.n_action_steps}, {args.episodes} held-out episodes per task")
     print(f"{'task':26s} {'success':>8s} {'95% CI':>13s} {'1 - 1/M':>8s}")
-    for task_id, spec in toy_env.TASKS.items():
+    for task_id in tasks:
+        spec = toy_env.TASKS[task_id]
         seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
         wins = sum(uncommitted_episode(task_id, s, args.n_action_steps, rng) for s in seeds)
         lo, hi = wilson_interval(wins, len(seeds))
