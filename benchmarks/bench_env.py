@@ -1,6 +1,6 @@
 """Benchmark of the toy tasks: env steps per second with rendering, and demo collection time.
 
-    python benchmarks/bench_env.py [--steps 20000] [--size 48]
+    python benchmarks/bench_env.py [--steps 20000] [--size 48] [--tasks all]
 
 Prints, per task, the median over 5 repeats of env steps/s for one env on one core (random
 actions, the 48 px observation rendered every step) and the wall time to collect 200 expert
@@ -24,7 +24,7 @@ import toy_env  # noqa: E402
 def steps_per_second(task_id: str, steps: int, size: int) -> float:
     env = toy_env.make_env(task_id, image_size=size)
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, size=(steps, 3)).astype(np.float32)
+    actions = rng.uniform(-1, 1, size=(steps, *env.action_space.shape)).astype(np.float32)
     env.reset(seed=0)
     t0 = time.perf_counter()
     for a in actions:
@@ -39,9 +39,12 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20000, help="env steps per repeat")
     p.add_argument("--size", type=int, default=toy_env.DEFAULT_IMAGE_SIZE, help="image size")
     p.add_argument("--repeats", type=int, default=5, help="repeats (the median is printed)")
+    p.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
     args = p.parse_args()
+    tasks = list(toy_env.TASKS) if args.tasks == "all" else [
+        toy_env.resolve_task(t.strip()) for t in args.tasks.split(",")]
     print(f"{'task':<40} {'steps/s (median)':>17} {'200 demos (s)':>14} {'frames':>7}")
-    for task_id in toy_env.TASKS:
+    for task_id in tasks:
         sps = statistics.median(steps_per_second(task_id, args.steps, args.size)
                                 for _ in range(args.repeats))
         t0 = time.perf_counter()
