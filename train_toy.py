@@ -67,7 +67,7 @@ class TrainConfig:
     """Every setting of one run; each field is a command-line flag (``--n-demos`` etc.)."""
 
     tasks: str = "default"
-    """Task ids or bare names, comma-separated; a family (back_and_forth, crossing_path, multi_goal); 'all';
+    """Task ids or bare names, comma-separated; a family (back_and_forth, crossing_path, multi_goal, bimanual); 'all' (refused: it mixes 3- and 6-value actions);
     or 'default' = MoveBlockOutAndBack + MoveBlockToOtherGrid (one per family)."""
     policies: str = "frame,intent"
     """Model variants to train, comma-separated: frame, raw_last, raw_uniform, memory, intent, oracle."""
