@@ -67,8 +67,9 @@ class TrainConfig:
     """Every setting of one run; each field is a command-line flag (``--n-demos`` etc.)."""
 
     tasks: str = "default"
-    """Task ids or bare names, comma-separated; a family (back_and_forth, crossing_path, multi_goal, bimanual); 'all' (refused: it mixes 3- and 6-value actions);
-    or 'default' = MoveBlockOutAndBack + MoveBlockToOtherGrid (one per family)."""
+    """Task ids or bare names, comma-separated; families (back_and_forth, crossing_path, multi_goal, bimanual; one run takes tasks of one
+    action size: the bimanual ones have 6 values, the others 3); or 'default' =
+    MoveBlockOutAndBack + MoveBlockToOtherGrid (one per family)."""
     policies: str = "frame,intent"
     """Model variants to train, comma-separated: frame, raw_last, raw_uniform, memory, intent, oracle."""
     steps: int = 1000
@@ -94,7 +95,7 @@ class TrainConfig:
     demo_perturb: float = 0.05
     """Probability per demo step of executing a mistake instead of the expert's action (the
     label stays the expert's), so that the policies see recoveries (0: clean demos)."""
-    context_pretrain_steps: int = 300
+    context_pretrain_steps: int = 600
     """Steps of q_psi's geometry pretraining, run once and shared by every variant (0: none)."""
     history_pretrain_frame_steps: int = 400
     """Steps of g_phi's geometry pretraining on single frames."""
@@ -126,8 +127,6 @@ class TrainConfig:
         names = [s.strip() for s in self.tasks.split(",") if s.strip()]
         if names == ["default"]:
             return list(DEFAULT_TASKS)
-        if names == ["all"]:
-            return list(toy_env.TASKS)
         out: list[str] = []
         for name in names:
             if name in toy_env.FAMILIES:
@@ -425,8 +424,8 @@ def _pretraining_inputs(frames, geometry, cfg: ivm.IntentVLAConfig, device) -> t
     return frames, (geo - geo.mean(0)) / geo.std(0).clamp_min(1e-3)
 
 
-def pretrain_context_encoder(policy: ivm.IntentVLAPolicy, frames, geometry, steps: int = 300,
-                             batch: int = 64, lr: float = 1e-3, seed: int = 0) -> dict:
+def pretrain_context_encoder(policy: ivm.IntentVLAPolicy, frames, geometry, steps: int = 600,
+                             batch: int = 64, lr: float = 2e-3, seed: int = 0) -> dict:
     """Teach q_psi where things are before the policy is trained (any variant).
 
     Toy stand-in for the VLM's own pretraining: the paper fine-tunes Qwen3-VL, which already
@@ -435,7 +434,11 @@ def pretrain_context_encoder(policy: ivm.IntentVLAPolicy, frames, geometry, step
     regresses each single frame's geometry vector (agent, object, place centres, gripper
     state; no intent, no phase) from the mean of its image and keypoint tokens through a
     throw-away linear head. Text is the default instruction, proprio is zero (the image must
-    carry the positions). Targets are standardised; the loss is MSE.
+    carry the positions). Targets are standardised; the loss is MSE. The learning rate decays
+    from ``lr`` to 10% on a cosine: with 300 constant-rate steps the place centres were still
+    0.11 table units off on average (2.6 px), and the trained policies set the block down that
+    far from a pad's centre, often outside it; 600 decayed steps at twice the rate bring it to
+    0.04 (the failed-episode traces and the measurements are in the README).
 
     Returns {"loss": [...], "seconds": wall time}."""
     enc, cfg, device = policy.model.context_encoder, policy.config, policy.device
@@ -449,7 +452,9 @@ def pretrain_context_encoder(policy: ivm.IntentVLAPolicy, frames, geometry, step
     text = policy.tokenize([policy.instruction]).expand(batch, -1)
     proprio = torch.zeros(batch, cfg.proprio_dim, device=device)
     out, t0 = {"loss": []}, time.time()
-    for _ in range(steps):
+    for i in range(steps):
+        for group in opt.param_groups:
+            group["lr"] = lr * (0.1 + 0.45 * (1 + math.cos(math.pi * i / steps)))
         rows = torch.randint(len(frames), (batch,), generator=gen).to(device)
         feats, _ = enc(frames[rows], text, proprio)
         loss = F.mse_loss(head(feats[:, :n_image].mean(1)), geo_n[rows])

@@ -91,7 +91,7 @@ def aliasing_job(fast: bool | None = None) -> TrainConfig:
     """Settings of the aliasing diagnostic (notebook 1): all four tasks, 200 demos each and the
     default geometry pretrainings of both encoders (FAST: 20 demos, a few steps). Nothing is
     trained on actions."""
-    return _job(fast, "runs/aliasing", tasks="all")
+    return _job(fast, "runs/aliasing", tasks="back_and_forth,crossing_path")
 
 
 def analysis_budget(fast: bool | None = None) -> dict:

@@ -109,7 +109,8 @@ def test_lr_schedule_warms_up_holds_then_decays():
 def test_task_selection():
     assert tt.TrainConfig(tasks="crossing_path").task_ids() == [
         "IntentVLAMini/MoveBlockToOtherGrid-v0", "IntentVLAMini/MoveBlockToOppositeGrid-v0"]
-    assert len(tt.TrainConfig(tasks="all").task_ids()) == len(tt.toy_env.TASKS)
+    one_gripper = "back_and_forth,crossing_path,multi_goal"
+    assert len(tt.TrainConfig(tasks=one_gripper).task_ids()) == len(tt.toy_env.TASKS) - 2
     assert tt.TrainConfig(tasks="CookAndReturn").task_ids() == [
         "IntentVLAMini/CookAndReturn-v0"]
     assert np.all([t in tt.toy_env.TASKS for t in tt.TrainConfig().task_ids()])
