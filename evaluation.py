@@ -274,8 +274,8 @@ def plot_results(records: list[dict], logs: dict[str, dict], out: str,
 def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
                   model_samples: int = 0, history_ablation: str = "none", suffix: str = "",
                   every: int = 4, max_frames: int = 14) -> str:
-    """One episode of each policy from the same seed (the episode ``evaluate`` counts for
-    that seed), side by side; frames inside an ambiguity window have red borders."""
+    """One episode of each policy from the same seed (run alone, so reproducible; ``evaluate``
+    runs it among the other seeds' episodes, with other noise), side by side; frames inside an ambiguity window have red borders."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -283,7 +283,6 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
     rows = []
     for name, policy in policies.items():
         policy.history_ablation = history_ablation
-        torch.manual_seed(seed)
         ep = run_episode(policy, task_id, seed, model_samples, frames=True)
         policy.history_ablation = "none"
         rows.append((name, ep))
@@ -324,7 +323,6 @@ def animate_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, see
 
     rows = []
     for name, policy in policies.items():
-        torch.manual_seed(seed)
         rows.append((name, run_episode(policy, task_id, seed, frames=True, render_size=size)))
     n = max(len(ep["frames"]) for _, ep in rows)
     fig, axes = plt.subplots(1, len(rows), figsize=(2.3 * len(rows), 2.7), squeeze=False)
