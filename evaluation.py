@@ -275,7 +275,8 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
                   model_samples: int = 0, history_ablation: str = "none", suffix: str = "",
                   every: int = 4, max_frames: int = 14) -> str:
     """One episode of each policy from the same seed (run alone, so reproducible; ``evaluate``
-    runs it among the other seeds' episodes, with other noise), side by side; frames inside an ambiguity window have red borders."""
+    runs it among the other seeds' episodes, with other noise), side by side; frames inside an
+    ambiguity window have red borders."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
