@@ -74,7 +74,7 @@ def readme_seed_table() -> tuple[list[int], dict]:
 
 def test_the_readme_seed_table_is_readable():
     seeds, rows = readme_seed_table()
-    assert len(seeds) >= 3 and not {0, 1, 2, 3, 4} & set(seeds)  # none a development seed
+    assert len(seeds) >= 5 and not {0, 1, 2, 3, 4} & set(seeds)  # none a development seed
     assert set(rows) == {(p, t) for p in ("frame", "intent", "oracle")
                          for t in ("MoveBlockOutAndBack", "MoveBlockToOtherGrid")}
     for row in rows.values():
