@@ -34,13 +34,14 @@ PRESENTATION = ("plot_results", "plot_rollouts", "animate_rollouts", "format_tab
 
 
 # ----------------------------------------------------------------------------- metrics
-def icc_l2(chunk_t: np.ndarray, chunk_next: np.ndarray, r: int) -> float:
+def icc_l2(chunk_t: np.ndarray, chunk_next: np.ndarray, r: int, dims=None) -> float:
     """Inter-chunk consistency error of two chunks planned r steps apart (paper Eq. icc_l2):
 
         ICC_t = 1 / (H - r) * sum_{j=r}^{H-1} || a_{t+j}^{(t)} - a_{t+j}^{(t+r)} ||_2^2
 
     ``chunk_t[j]`` is the action for time t + j planned at t, and ``chunk_next[j - r]`` the
-    action for the same time planned at t + r. Lower is more consistent."""
+    action for the same time planned at t + r. Lower is more consistent. ``dims`` keeps only
+    those action values (e.g. the targets x, y without the gripper, ``xy_dims``)."""
     chunk_t = np.asarray(chunk_t, dtype=np.float64)
     chunk_next = np.asarray(chunk_next, dtype=np.float64)
     if chunk_t.shape != chunk_next.shape or chunk_t.ndim != 2:
@@ -50,7 +51,14 @@ def icc_l2(chunk_t: np.ndarray, chunk_next: np.ndarray, r: int) -> float:
     if not 1 <= r < h:
         raise ValueError(f"r={r}; accepted: 1 <= r < H = {h}")
     diff = chunk_t[r:] - chunk_next[: h - r]
+    if dims is not None:
+        diff = diff[:, list(dims)]
     return float((diff ** 2).sum(axis=1).mean())
+
+
+def xy_dims(action_dim: int) -> list[int]:
+    """The target-position values of an action [x, y, grip] per gripper: every value but the grips."""
+    return [i for i in range(action_dim) if i % 3 != 2]
 
 
 def p_switch(p_t: Iterable[float], p_next: Iterable[float]) -> float:
@@ -107,7 +115,7 @@ def policy_obs(obs: dict, info: dict, instruction: str) -> dict:
 
 @torch.no_grad()
 def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], model_samples: int = 0,
-                 frames: bool = False, render_size: int = 96, on_done=None) -> list[dict]:
+                 frames: bool = False, render_size: int = 96, on_done=None, cue_lag: int = 1) -> list[dict]:
     """Closed-loop episodes of ``seeds``, stepped together: at each step the episodes that
     replan share one forward pass (``IntentVLAPolicy.select_actions``), and so do the model
     samples. At every decision (a new chunk) it records the chunk and, inside ambiguity
@@ -121,7 +129,8 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
 
     The random stream is seeded with the first seed, so one episode alone is reproducible;
     in a batch an episode's noise depends on its companions (same statistics, other draws).
-    ``on_done(episode)`` is called as each episode ends."""
+    ``on_done(episode)`` is called as each episode ends. Each decision pair also records
+    the xy-only ICC-L2 and M (``info["num_intents"]``), so P_switch can be grouped by M."""
     if not seeds:
         return []
     spec = toy_env.TASKS[toy_env.resolve_task(task_id)]
@@ -130,11 +139,12 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     eps = []
     for seed in seeds:
         env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None,
-                                 render_size=render_size)
+                               render_size=render_size, cue_lag=cue_lag)
         obs, info = env.reset(seed=seed)
         eps.append({"env": env, "obs": obs, "info": info, "rollout": policy.new_rollout(),
                     "prev": None,  # (chunk, samples, t) of the previous decision, if it was in a window
-                    "icc": [], "switches": [], "p_model": [], "theory": [], "frames": []})
+                    "icc": [], "icc_xy": [], "switches": [], "p_model": [], "m": [], "m_model": [],
+                    "theory": [], "frames": []})
     running, t = list(eps), 0
     while running:
         pobs = [policy_obs(e["obs"], e["info"], spec.instruction) for e in running]
@@ -159,7 +169,9 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
                 if info["ambiguous"] and prev is not None and prev[2] == t - r:
                     old_chunk, old_samples, _ = prev
                     e["icc"].append(icc_l2(old_chunk, chunk, r))
+                    e["icc_xy"].append(icc_l2(old_chunk, chunk, r, xy_dims(chunk.shape[-1])))
                     e["switches"].append((u.chunk_intent(old_chunk[r:]), u.chunk_intent(chunk)))
+                    e["m"].append(int(info["num_intents"]))
                     e["theory"].append(p_switch_theory(info["num_intents"]))
                     if sampled is not None and old_samples is not None:
                         n_z = spec.num_intents
@@ -167,6 +179,7 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
                         p_new = intent_distribution([u.chunk_intent(c) for c in sampled], n_z)
                         if not (np.isnan(p_old).any() or np.isnan(p_new).any()):
                             e["p_model"].append(p_switch(p_old, p_new))
+                            e["m_model"].append(int(info["num_intents"]))
                 e["prev"] = (chunk, sampled, t) if info["ambiguous"] else None
             e["obs"], _, terminated, truncated, e["info"] = e["env"].step(action)
             e["steps"] = t + 1
@@ -178,21 +191,26 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
             if on_done is not None:
                 on_done(e)
         running = [e for e in running if not e["done"]]
-    keys = ("success", "steps", "icc", "switches", "p_model", "theory", "frames")
+    keys = ("success", "steps", "icc", "icc_xy", "switches", "p_model", "m", "m_model", "theory", "frames")
     return [{k: e[k] for k in keys} for e in eps]
 
 
 def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samples: int = 0,
-                frames: bool = False, render_size: int = 96) -> dict:
+                frames: bool = False, render_size: int = 96, cue_lag: int = 1) -> dict:
     """One closed-loop episode (``run_episodes`` of one seed)."""
-    return run_episodes(policy, task_id, [seed], model_samples, frames, render_size)[0]
+    return run_episodes(policy, task_id, [seed], model_samples, frames, render_size, cue_lag=cue_lag)[0]
 
 
 def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: int,
-             model_samples: int = 16, history_ablation: str = "none") -> dict:
+             model_samples: int = 16, history_ablation: str = "none", cue_lag: int = 1) -> dict:
     """Closed-loop evaluation on ``n_episodes`` held-out seeds (``toy_env.episode_seeds(seed,
-    n, "eval")``, disjoint from the demos'), run together (``run_episodes``), with the history
-    damaged by ``history_ablation``."""
+    n, "eval")``, disjoint from the demos'), run together (``run_episodes``) at ``cue_lag``,
+    with the history damaged by ``history_ablation``.
+
+    Besides success and the ICC-L2 / P_switch summaries, the record keeps, grouped by M (the
+    intents one frame aliases at that decision), each P_switch estimate beside 1 - 1/M
+    (``p_switch_by_m``), and the mean ICC-L2 of decision pairs whose chunks switched intent
+    against those that did not (``icc_l2_by_switch``): the link between the two metrics."""
     policy.eval()
     policy.history_ablation = history_ablation
     t0 = time.time()
@@ -204,21 +222,38 @@ def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: i
         done.append(episode["success"])
         bar.update(len(done), success=float(np.mean(done)))
 
-    eps = run_episodes(policy, task_id, seeds, model_samples, on_done=progress)
+    eps = run_episodes(policy, task_id, seeds, model_samples, on_done=progress, cue_lag=cue_lag)
     policy.history_ablation = "none"
     wins = sum(e["success"] for e in eps)
     icc = np.array([x for e in eps for x in e["icc"]])
+    icc_xy = np.array([x for e in eps for x in e["icc_xy"]])
     pm = [x for e in eps for x in e["p_model"]]
     th = [x for e in eps for x in e["theory"]]
+    pairs = [(x, a, b, m) for e in eps for x, (a, b), m in zip(e["icc"], e["switches"], e["m"])]
+    model_by_m = [(x, m) for e in eps for x, m in zip(e["p_model"], e["m_model"])]
 
     def stat(values, fn):
         return float(fn(values)) if len(values) else float("nan")
+
+    by_m = {}
+    for m in sorted({p[3] for p in pairs} | {m for _, m in model_by_m}):
+        switches = [(a, b) for _, a, b, mm in pairs if mm == m]
+        model = [x for x, mm in model_by_m if mm == m]
+        by_m[str(m)] = {"p_switch_rollout": switch_rate(switches), "p_switch_model": stat(model, np.mean),
+                        "p_switch_theory": p_switch_theory(m), "n_pairs": len(switches), "n_model": len(model)}
+    decided = [(x, a != b) for x, a, b, _ in pairs if a >= 0 and b >= 0]
+    by_switch = {name: {"icc_l2_mean": stat([x for x, sw in decided if sw == flag], np.mean),
+                        "n": sum(sw == flag for _, sw in decided)}
+                 for name, flag in (("switch", True), ("no_switch", False))}
 
     return {
         "task": task_id, "n_episodes": len(eps),
         "success_rate": wins / max(1, len(eps)), "success_ci": list(wilson_interval(wins, len(eps))),
         "icc_l2_mean": stat(icc, np.mean), "icc_l2_p90": stat(icc, lambda v: np.percentile(v, 90)),
         "icc_l2_std": stat(icc, np.std), "n_icc_pairs": int(len(icc)),
+        "icc_l2_xy_mean": stat(icc_xy, np.mean), "icc_l2_xy_p90": stat(icc_xy, lambda v: np.percentile(v, 90)),
+        "icc_l2_xy_std": stat(icc_xy, np.std),
+        "p_switch_by_m": by_m, "icc_l2_by_switch": by_switch, "cue_lag": cue_lag,
         "p_switch_rollout": switch_rate([p for e in eps for p in e["switches"]]),
         "p_switch_model": stat(pm, np.mean), "p_switch_theory": stat(th, np.mean),
         "mean_steps": float(np.mean([e["steps"] for e in eps])) if eps else float("nan"),
@@ -273,7 +308,7 @@ def plot_results(records: list[dict], logs: dict[str, dict], out: str,
 
 def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
                   model_samples: int = 0, history_ablation: str = "none", suffix: str = "",
-                  every: int = 4, max_frames: int = 14) -> str:
+                  every: int = 4, max_frames: int = 14, cue_lag: int = 1) -> str:
     """One episode of each policy from the same seed (run alone, so reproducible; ``evaluate``
     runs it among the other seeds' episodes, with other noise), side by side; frames inside an
     ambiguity window have red borders."""
@@ -284,7 +319,7 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
     rows = []
     for name, policy in policies.items():
         policy.history_ablation = history_ablation
-        ep = run_episode(policy, task_id, seed, model_samples, frames=True)
+        ep = run_episode(policy, task_id, seed, model_samples, frames=True, cue_lag=cue_lag)
         policy.history_ablation = "none"
         rows.append((name, ep))
     ncols = min(max_frames, max(len(range(0, len(ep["frames"]), every)) for _, ep in rows))

@@ -83,6 +83,7 @@ HISTORY_VARIANTS = ("intent", "oracle")  # read h_t^K through g_phi and the gate
 TOY_HISTORY_ENCODERS = ("vggt_mini", "cnn")  # every registered name: HISTORY_ENCODER_REGISTRY
 AUTOCAST_DTYPES = ("none", "bf16")
 WINDOW_RULES = ("last", "uniform", "stride", "current")
+MEMORY_ENTRIES = ("context", "history")  # what a memory bank entry is: q_psi's tokens / frozen g_phi's
 HISTORY_ABLATIONS = ("none", "shuffle", "blank")  # evaluation-time: keep / permute / blank the history
 N_SPECIAL = 5  # tokens kept per history frame: 1 camera + 4 registers (as IntentVLA keeps from VGGT)
 N_REGISTERS = N_SPECIAL - 1
@@ -184,6 +185,10 @@ class IntentVLAConfig:
     # --- memory baseline
     memory_length: int = 16
     """MemoryVLA bank length: beyond it the most similar adjacent entries are merged."""
+    memory_entries: str = "context"
+    """What one bank entry is: context = 5 pooled tokens of q_psi's own output for that frame
+    (MemoryVLA's bank holds the VLM's tokens); history = the frozen, geometry-pretrained g_phi's
+    5 per-frame tokens (IntentVLA-mini's encoder read by MemoryVLA's reader)."""
     # --- flow-matching action head
     n_dit_layers: int = 4
     """DiT blocks; even ones cross-attend to C_t, odd ones self-attend (GR00T interleaving)."""
@@ -220,6 +225,7 @@ class IntentVLAConfig:
             if f.type == "bool" and not isinstance(value, bool):
                 raise bad_value(f.name, value, "True or False")
         choices = {"variant": VARIANTS, "history_window": WINDOW_RULES, "autocast_dtype": AUTOCAST_DTYPES,
+                   "memory_entries": MEMORY_ENTRIES,
                    "context_encoder": CONTEXT_ENCODER_REGISTRY, "history_encoder": HISTORY_ENCODER_REGISTRY}
         for name, accepted in choices.items():
             if getattr(self, name) not in accepted:
@@ -253,7 +259,7 @@ class IntentVLAConfig:
             raise bad_value("history_k", self.history_k, f"<= history_span = {self.history_span} for the 'uniform' rule")
         if self.variant == "raw_uniform" and self.raw_k > self.raw_span:
             raise bad_value("raw_k", self.raw_k, f"<= raw_span = {self.raw_span}")
-        if self.variant == "memory" and not self.freeze_history_encoder:
+        if self.variant == "memory" and self.memory_entries == "history" and not self.freeze_history_encoder:
             raise bad_value("freeze_history_encoder", False,
                             "True for the memory variant (its bank holds precomputed entries)")
         if not 0.0 < self.flow_s_cap <= 1.0 or self.flow_beta_alpha <= 0 or self.flow_beta_beta <= 0:
@@ -264,6 +270,14 @@ class IntentVLAConfig:
         """The window g_phi reads (intent) and is pretrained on."""
         return WindowSpec(self.history_k, self.history_window, self.history_span,
                           self.history_stride, self.history_include_current)
+
+    def reads_history_encoder(self) -> bool:
+        """Whether this variant builds g_phi: intent, oracle, and a memory bank of g_phi's tokens."""
+        return self.variant in HISTORY_VARIANTS or (self.variant == "memory" and self.memory_entries == "history")
+
+    def memory_entry_dim(self) -> int:
+        """Width of one memory bank token: d (q_psi's) or d_h (g_phi's)."""
+        return self.d_model if self.memory_entries == "context" else self.history_dim
 
     def variant_window(self) -> "WindowSpec | None":
         """The frames a variant reads besides o_t; None for frame and memory (a bank)."""
@@ -1078,7 +1092,7 @@ class IntentVLA(nn.Module):
       history_tokens   (B,K',5,d_h): cached per-frame tokens of the window (intent, frozen
                        per-frame g_phi), or
       history_images   (B,K',3,S,S): the window frames (raw_last / raw_uniform; intent)
-      memory_tokens    (B,L,5,d_h), memory_age (B,L) long, memory_mask (B,L) bool (memory)
+      memory_tokens    (B,L,5,d or d_h), memory_age (B,L) long, memory_mask (B,L) bool (memory)
       intent           (B,) long, the true intent (oracle)
     """
 
@@ -1087,15 +1101,15 @@ class IntentVLA(nn.Module):
         self.config = cfg
         window = cfg.variant_window()
         self.context_encoder = build_context_encoder(cfg, window.n_frames if cfg.variant in RAW_VARIANTS else 0)
-        self.history_encoder = build_history_encoder(cfg) if cfg.variant in HISTORY_VARIANTS + ("memory",) else None
-        if cfg.variant == "memory" and not is_per_frame(self.history_encoder):
+        self.history_encoder = build_history_encoder(cfg) if cfg.reads_history_encoder() else None
+        if cfg.variant == "memory" and self.history_encoder is not None and not is_per_frame(self.history_encoder):
             raise bad_value("history_encoder", cfg.history_encoder, "one with per-frame tokens "
                             "(encode_frames, mix) for the memory variant, whose bank holds them")
         if cfg.variant in HISTORY_VARIANTS:
             self.history_projection = HistoryProjection(cfg.history_dim, cfg.d_model)
             self.fusion = GatedCrossAttentionFusion(cfg.d_model, cfg.n_heads, cfg.gate_init)
         if cfg.variant == "memory":
-            self.memory_reader = GatedMemoryReader(cfg.history_dim, cfg.d_model, cfg.n_heads)
+            self.memory_reader = GatedMemoryReader(cfg.memory_entry_dim(), cfg.d_model, cfg.n_heads)
         if cfg.variant == "oracle":
             self.intent_embedding = nn.Embedding(cfg.num_intents, cfg.d_model)
         self.action_head = FlowMatchingActionHead(cfg)
@@ -1156,6 +1170,21 @@ class IntentVLA(nn.Module):
         if cfg.variant == "oracle":
             return append_token(feats, mask, self.intent_embedding(batch["intent"])[:, None])
         return feats, mask
+
+    @torch.no_grad()
+    def memory_entry(self, image: Tensor, instruction_ids: Tensor, proprio: Tensor) -> Tensor:
+        """One MemoryVLA bank entry per frame from q_psi's own output F = q_psi(o, l) (B, N, d):
+
+            m = [ mean_n F_n ; mean of F over each of 4 consecutive quarters of its N tokens ]
+
+        (B, 5, d): one pooled 'cognitive' token and four pooled 'perceptual' tokens, the same
+        5 tokens per frame that g_phi keeps. Toy departure: MemoryVLA's perceptual stream is
+        256 compressed vision tokens and its cognitive token the LLM's output; here both are
+        pools of the small q_psi's tokens (images, keypoints, words and proprio in that order).
+        Entries carry no gradient, as a bank written during the rollout carries none."""
+        feats, _ = self.context_encoder(image, instruction_ids, proprio)
+        quarters = torch.tensor_split(feats, N_REGISTERS, dim=1)
+        return torch.stack([feats.mean(1)] + [q.mean(1) for q in quarters], 1).float()
 
     def condition(self, batch: dict) -> Tensor | None:
         """The oracle's true intent as a conditioning of every DiT block's adaptive norm (None for
@@ -1422,7 +1451,8 @@ class IntentVLAPolicy(nn.Module):
             if "memory_tokens" not in batch:
                 raise ValueError("the memory variant needs batch['memory_tokens'], ['memory_age'], ['memory_mask']")
             shape = (b, cfg.memory_length)
-            out["memory_tokens"] = self._vector(batch["memory_tokens"], "memory_tokens", shape + (N_SPECIAL, cfg.history_dim))
+            out["memory_tokens"] = self._vector(batch["memory_tokens"], "memory_tokens",
+                                                shape + (N_SPECIAL, cfg.memory_entry_dim()))
             out["memory_age"] = self._ids(batch["memory_age"], "memory_age", shape)
             out["memory_mask"] = torch.as_tensor(batch["memory_mask"], dtype=torch.bool, device=self.device)
             if tuple(out["memory_mask"].shape) != shape:
@@ -1446,6 +1476,28 @@ class IntentVLAPolicy(nn.Module):
         with self.autocast():
             return torch.cat([enc.encode_frames(frames[i: i + batch_size]).float()
                               for i in range(0, len(frames), batch_size)])
+
+    @torch.no_grad()
+    def memory_entries(self, images, proprio, instruction_ids, batch_size: int = 512) -> Tensor:
+        """Bank entries (N, 5, d) of q_psi for frames (N,...), proprio (N, P) in env units and
+        instruction_ids (N, T), by the current weights in eval mode (``IntentVLA.memory_entry``):
+        a memory policy with memory_entries='context' trains on banks of these, rebuilt as
+        q_psi trains (``train_toy.DemoBatches.refresh_memory``)."""
+        if self.config.variant != "memory" or self.config.memory_entries != "context":
+            raise bad_value("memory_entries", f"{self.config.variant}/{self.config.memory_entries}",
+                            "a memory policy with memory_entries='context'")
+        frames = self.prepare_images(images, "frames")
+        proprio = self.normalize_proprio(self._vector(proprio, "proprio", (len(frames), self.config.proprio_dim)))
+        ids = torch.as_tensor(instruction_ids, dtype=torch.long, device=self.device)
+        was_training = self.training
+        self.eval()
+        try:
+            with self.autocast():
+                return torch.cat([self.model.memory_entry(frames[i: i + batch_size], ids[i: i + batch_size],
+                                                          proprio[i: i + batch_size])
+                                  for i in range(0, len(frames), batch_size)])
+        finally:
+            self.train(was_training)
 
     # ------------------------------------------------------------------ loss and sampling
     def draw_flow(self, n_rows: int) -> dict:
@@ -1534,12 +1586,18 @@ class IntentVLAPolicy(nn.Module):
             if self.config.variant == "oracle" and frame["intent"] is None:
                 raise ValueError("the oracle variant needs obs['intent'] (the true intent id)")
             frames.append(frame)
-        enc = self.model.history_encoder
+        enc, images = self.model.history_encoder, torch.stack([f["image"] for f in frames])
+        tokens = None
         if enc is not None and is_per_frame(enc):
             with self.autocast():
-                tokens = enc.encode_frames(torch.stack([f["image"] for f in frames])).float()
-            for frame, tok in zip(frames, tokens):
-                frame["tokens"] = tok
+                tokens = enc.encode_frames(images).float()
+        elif self.config.variant == "memory":  # memory_entries = 'context': q_psi's own tokens
+            ids = self.tokenize([f["instruction"] for f in frames])
+            proprio = self.normalize_proprio(torch.stack([f["proprio"] for f in frames]))
+            with self.autocast():
+                tokens = self.model.memory_entry(images, ids, proprio)
+        for i, frame in enumerate(frames if tokens is not None else []):
+            frame["tokens"] = tokens[i]
         return frames
 
     def _inference_batch(self, frame: dict, rollout: "Rollout") -> dict:

@@ -92,6 +92,10 @@ class TrainConfig:
     """Seed of torch, numpy, the demos and the evaluation episodes."""
     n_demos: int = 200
     """Expert episodes per task (10% of them are held out)."""
+    cue_lag: int = 1
+    """Cue lag of every task, for demos and evaluation (toy_env.CUE_LAG_NOTE): the steps between
+    the last frame that shows the intent and the decision that needs it; 1 = no hold (the
+    tasks as first built), 0 = each task at its benchmark lag (TaskSpec.benchmark_cue_lag)."""
     demo_perturb: float = 0.05
     """Probability per demo step of executing a mistake instead of the expert's action (the
     label stays the expert's), so that the policies see recoveries (0: clean demos)."""
@@ -135,6 +139,10 @@ class TrainConfig:
                 out.append(toy_env.resolve_task(name))
         return list(dict.fromkeys(out))
 
+    def task_cue_lag(self, task_id: str) -> int:
+        """The cue lag this run gives ``task_id`` (``cue_lag``; 0 = the task's benchmark lag)."""
+        return self.cue_lag or toy_env.TASKS[task_id].benchmark_cue_lag
+
     def variants(self) -> list[str]:
         names = [s.strip() for s in self.policies.split(",") if s.strip()]
         for name in names:
@@ -173,6 +181,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "eval_every", "model_samples"):
             if getattr(self, name) < 1:
                 raise ivm.bad_value(name, getattr(self, name), "an integer >= 1")
+        if self.cue_lag != 0 and not (isinstance(self.cue_lag, int) and 1 <= self.cue_lag <= 100):
+            raise ivm.bad_value("cue_lag", self.cue_lag, "0 (each task at its benchmark lag) or an int in [1, 100]")
         for name in ("context_pretrain_steps", "history_pretrain_frame_steps",
                      "history_pretrain_window_steps", "eval_episodes", "warmup_steps", "threads"):
             if getattr(self, name) < 0:
@@ -288,10 +298,11 @@ def load_demos(task_ids: list[str], cfg: TrainConfig) -> dict[str, toy_env.Demos
     """Expert demos per task, cached under demos_cache/ (re-made when the task code changes)."""
     out, size = {}, cfg.model.image_size
     for task_id in task_ids:
-        name = toy_env.TASKS[task_id].name
-        path = os.path.join("demos_cache", f"{name}-n{cfg.n_demos}-s{cfg.seed}-{size}px-p{cfg.demo_perturb}.npz")
+        name, lag = toy_env.TASKS[task_id].name, cfg.task_cue_lag(task_id)
+        path = os.path.join("demos_cache", f"{name}-n{cfg.n_demos}-s{cfg.seed}-{size}px-p{cfg.demo_perturb}"
+                            + (f"-lag{lag}" if lag != 1 else "") + ".npz")
         out[task_id] = toy_env.collect_demos(task_id, cfg.n_demos, cfg.seed, size, path=path,
-                                             perturb=cfg.demo_perturb)
+                                             perturb=cfg.demo_perturb, cue_lag=lag)
     return out
 
 
@@ -372,8 +383,19 @@ class DemoBatches:
         self.hist_idx = None if window is None else torch.from_numpy(ivm.history_indices(self.episode, self.step, window))
         self.memory = None
         if cfg.variant == "memory":
-            self.memory = ivm.build_memory_banks(self.frame_tokens, self.episode, self.step, cfg.memory_length)
+            self.refresh_memory(policy)
         self.per_task = max(1, batch_size // len(tables))
+
+    def refresh_memory(self, policy: ivm.IntentVLAPolicy) -> None:
+        """(Re)build every row's memory bank (``ivm.build_memory_banks``). With g_phi's entries
+        (memory_entries='history') they are fixed; with q_psi's own ('context') they follow
+        q_psi as it trains, so ``train_policy`` rebuilds the banks every ``eval_every`` steps.
+        Toy departure: between rebuilds the banks hold entries of a q_psi up to that many steps
+        old (a bank recomputed per sample would cost a q_psi pass per bank slot)."""
+        cfg = self.config
+        entries = (self.frame_tokens if cfg.memory_entries == "history"
+                   else policy.memory_entries(self.images, self.proprio, self.instruction_ids))
+        self.memory = ivm.build_memory_banks(entries, self.episode, self.step, cfg.memory_length)
 
     def __len__(self) -> int:
         return len(self.images)
@@ -673,6 +695,8 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                     if variant in ivm.HISTORY_VARIANTS:
                         log["gate"].append(torch.sigmoid(policy.model.fusion.alpha).item())
                     ckpt.save(policy, opt, gen, step, log)
+                    if data.memory is not None and policy.config.memory_entries == "context" and step < cfg.steps:
+                        data.refresh_memory(policy)
                 if bar is not None and (step % 10 == 0 or step == cfg.steps):
                     shown = {"loss": loss.item(), **({"held-out": log["held_out_loss"][-1]} if log["held_out_loss"] else {})}
                     bar.update(step, **shown)
@@ -748,7 +772,7 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
               f"history ablation: {cfg.history_ablation})")
         for task_id in task_ids:
             result = evaluation.evaluate(policy, task_id, cfg.seed, cfg.eval_episodes, cfg.model_samples,
-                                         cfg.history_ablation)
+                                         cfg.history_ablation, cue_lag=cfg.task_cue_lag(task_id))
             records.append({"policy": variant, **result,
                             "train_seconds": logs[variant].get("train_seconds", float("nan")),
                             "seed": cfg.seed, "history_ablation": cfg.history_ablation,
@@ -761,7 +785,8 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
         files = evaluation.plot_results(records, logs if not cfg.eval_only else {}, cfg.out, suffix)
         for task_id in task_ids:
             files.append(evaluation.plot_rollouts(policies, task_id, toy_env.episode_seeds(cfg.seed, 1, "eval")[0],
-                                                  cfg.out, cfg.model_samples, cfg.history_ablation, suffix))
+                                                  cfg.out, cfg.model_samples, cfg.history_ablation, suffix,
+                                                  cue_lag=cfg.task_cue_lag(task_id)))
         print("figures: " + ", ".join(files))
     return records
 

@@ -6,7 +6,10 @@ parameter counts of every variant at the default config. The rows:
 
     frame            Qwen3-VL-GR00T stand-in: current frame only
     raw_last (4/8/16) the current frame plus the last 4 / 8 / 16 raw frames as image tokens
-    intent (K = 16)  IntentVLA-mini: 16 history frames through the compact history pathway
+    intent (K = 16)  IntentVLA-mini: 16 history frames through the compact history pathway,
+                     cached: each past frame's per-frame tokens reused (what select_action does)
+                     uncached: g_phi run on the whole window for every chunk (the paper's VGGT
+                     caches nothing: this is the row to set beside its 7.53 vs 6.45 Hz)
 
 One call = ``policy.sample_chunks(obs, 1)`` after 20 ``select_action`` calls (the frame buffer
 full, 5 chunks planned as a warm-up): everything one replanning step costs (image conversion,
@@ -29,7 +32,7 @@ script says so and falls back to getrusage's ru_maxrss, which then includes the 
 Latency medians vary run to run on this shared 2-core machine (we saw up to 2x between runs);
 compare rows of one run only.
 
-    python benchmarks/bench_model.py [--calls 60] [--threads 2]
+    python benchmarks/bench_model.py [--calls 60] [--threads 2] [--json]
 """
 from __future__ import annotations
 
@@ -47,7 +50,8 @@ ROWS = (
     ("raw_last (4 frames)", dict(variant="raw_last", raw_k=4)),
     ("raw_last (8 frames)", dict(variant="raw_last", raw_k=8)),
     ("raw_last (16 frames)", dict(variant="raw_last", raw_k=16)),
-    ("intent (K = 16)", dict(variant="intent", history_k=16)),
+    ("intent (K = 16), cached", dict(variant="intent", history_k=16)),
+    ("intent (K = 16), uncached", dict(variant="intent", history_k=16, uncached=True)),
 )
 
 
@@ -78,6 +82,8 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    spec = dict(spec)
+    uncached = spec.pop("uncached", False)
     policy = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(**spec)).eval()
     rng = np.random.default_rng(0)
     S = policy.config.image_size
@@ -87,6 +93,8 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
     cold_rss = _status_kib("VmRSS")
     for o in obs[:20]:  # fill the frame buffer; also the warm-up (5 of these plan a chunk)
         policy.select_action(o)
+    if uncached:  # from here on g_phi looks unsplit: every chunk encodes the whole window
+        ivm.is_per_frame = lambda encoder: False
     reset = _reset_peak_rss()
     base_rss = _status_kib("VmRSS") if reset else cold_rss
     times = []
@@ -105,15 +113,16 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description="IntentVLA-mini inference efficiency (CPU)")
-    ap.add_argument("--calls", type=int, default=60, help="timed calls per model (>= 50)")
+    ap.add_argument("--calls", type=int, default=60, help="timed calls per model (medians want >= 50)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", action="store_true", help="also print the rows as one JSON line, last")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker), args.calls, args.threads)))
         return
-    if args.calls < 50:
-        raise SystemExit(f"--calls={args.calls}; accepted: >= 50")
+    if args.calls < 1:
+        raise SystemExit(f"--calls={args.calls}; accepted: an integer >= 1")
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
     results = {}
     for name, spec in ROWS:
@@ -121,7 +130,7 @@ def main(argv=None) -> None:
                               "--calls", str(args.calls), "--threads", str(args.threads)],
                              capture_output=True, text=True, env=env, check=True)
         results[name] = json.loads(out.stdout.strip().splitlines()[-1])
-    raw16, intent = results["raw_last (16 frames)"], results["intent (K = 16)"]
+    raw16, intent = results["raw_last (16 frames)"], results["intent (K = 16), uncached"]
     if not all(r["peak_reset"] for r in results.values()):
         print("NOTE: /proc/self/clear_refs not writable: peak memory falls back to ru_maxrss "
               "and includes the warm-up calls")
@@ -131,7 +140,7 @@ def main(argv=None) -> None:
     for name, r in results.items():
         print(f"{name:22s} {r['median_ms']:8.2f} ({r['p10_ms']:5.2f}-{r['p90_ms']:5.2f}) {1000 / r['median_ms']:9.1f} "
               f"{r['peak_mib']:9.2f} {r['context_tokens']:11d} {r['params']:9,d}")
-    print(f"intent vs raw_last (16 frames): {raw16['median_ms'] / intent['median_ms']:.2f}x faster "
+    print(f"intent (uncached, as the paper's) vs raw_last (16 frames): {raw16['median_ms'] / intent['median_ms']:.2f}x faster "
           f"(target >= 1.3x), peak memory {intent['peak_mib']:.2f} vs {raw16['peak_mib']:.2f} MiB "
           f"({'lower' if intent['peak_mib'] < raw16['peak_mib'] else 'NOT lower'})")
     sys.path.insert(0, ROOT)
@@ -141,6 +150,8 @@ def main(argv=None) -> None:
         c = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant)).parameter_counts()
         parts = ", ".join(f"{k} {v:,d}" for k, v in c.items() if k not in ("total", "trainable"))
         print(f"  {variant:12s} total {c['total']:9,d}  trainable {c['trainable']:9,d}   ({parts})")
+    if args.json:
+        print(json.dumps([{"name": name, **r} for name, r in results.items()]))
 
 
 if __name__ == "__main__":

@@ -83,7 +83,8 @@ def build(variant, demos=None, **kw):
     (dict(n_action_steps=0), r"n_action_steps=0; accepted"),
     (dict(image_size=50), r"image_size=50; accepted: a multiple of 8"),
     (dict(history_window="uniform", history_k=20, history_span=16), r"history_k=20; accepted: <= history_span"),
-    (dict(variant="memory", freeze_history_encoder=False), r"freeze_history_encoder=False"),
+    (dict(variant="memory", memory_entries="history", freeze_history_encoder=False), r"freeze_history_encoder=False"),
+    (dict(variant="memory", memory_entries="vlm"), r"memory_entries=.vlm.; accepted: \(.context., .history.\)"),
 ])
 def test_config_rejects_bad_values(kw, pattern):
     with pytest.raises(ValueError, match=pattern):

@@ -22,7 +22,8 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOTEBOOK_DIR = os.path.join(ROOT, "notebooks")
-NOTEBOOKS = ("01_aliasing.ipynb", "02_train_and_compare.ipynb", "03_mode_switching.ipynb")
+NOTEBOOKS = ("01_aliasing.ipynb", "02_train_and_compare.ipynb", "03_mode_switching.ipynb",
+             "04_window_coverage.ipynb")
 MAX_BYTES = 2 * 1024 * 1024
 CELL_TIMEOUT_S = 900
 sys.path.insert(0, ROOT)
@@ -80,6 +81,8 @@ def test_notebook_runs_top_to_bottom_in_fast_mode(name):
         for column in ("task", "M", "theory 1-1/M", "frame-only P_switch", "IntentVLA-mini P_switch"):
             assert column in out
         assert "MoveBlockToOppositeGrid" in out
+    if name.startswith("04"):  # coverage beside the suite's results, for every task
+        assert "coverage" in out and "records from results" in out and "PickFlashedBlock" in out
     print(f"{name}: {time.time() - t0:.1f}s")
 
 

@@ -1,0 +1,621 @@
+"""The paper's tables at toy scale: one command trains, evaluates and renders them all.
+
+    python -m benchmarks.paper_tables --seeds 10 11 12                 # every table
+    python -m benchmarks.paper_tables --seeds 10 --tables main window  # some tables
+    python -m benchmarks.paper_tables --fast                           # every code path, tiny
+
+Every table is a grid of *jobs*; a job is one ``train_toy.run`` of one row (a variant and its
+model settings) on one group of tasks (a family, or one task), at one cue lag and replan
+interval r, for one seed. Jobs shared by tables run once (IntentVLA-mini K = 16 on the
+families at their benchmark lags is a row of the main, window, encoder and component tables).
+Each job has its own run folder under ``<out>/runs/``; a finished one is read back, an
+unfinished one is resumed, so the command continues where it stopped. After each job every
+table is rendered again from all the records there are:
+
+    <out>/records.json   one record per seed, row, task (train_toy's record, config left out)
+    <out>/tables.md      the tables: mean +- sd over seeds per task, per family and overall,
+                         and a line per table saying whether the paper's ordering reproduces
+    <out>/*.png          the lag sweep, P_switch against r, ICC-L2 of switching decisions
+
+The efficiency table is ``benchmarks/bench_model.py`` (its own process per row), run at the end
+and rendered beside the others. Numbers of ``--fast`` mean nothing: it exists so that CI runs
+every table's code path in about a minute.
+
+What does not live here: training (train_toy.py), the metrics and closed-loop evaluation
+(evaluation.py), the variants (intentvla_mini.py).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import intentvla_mini as ivm  # noqa: E402
+import toy_env  # noqa: E402
+import train_toy  # noqa: E402
+from run_utils import read_json, write_json  # noqa: E402
+
+# Seeds 0-4 served to develop the default job and its recipe, 5-9 to report its README table:
+# the suite runs on seeds nobody tuned anything on.
+SUITE_SEEDS = (10, 11, 12)
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One row of a table: a variant and the model settings that make it."""
+
+    label: str
+    variant: str
+    model: tuple = ()  # (field, value) pairs of IntentVLAConfig
+
+
+ROWS = {
+    "frame": Row("frame-only", "frame"),
+    "raw_last4": Row("+ last 4 raw frames", "raw_last", (("raw_k", 4),)),
+    "raw_last8": Row("+ last 8 raw frames", "raw_last", (("raw_k", 8),)),
+    "raw_last16": Row("+ last 16 raw frames", "raw_last", (("raw_k", 16),)),
+    "raw_uniform": Row("+ 4 raw frames of the last 16", "raw_uniform", (("raw_k", 4), ("raw_span", 16))),
+    "memory": Row("MemoryVLA-style bank (q_psi entries)", "memory", (("memory_entries", "context"),)),
+    "memory_gphi": Row("bank of frozen g_phi tokens", "memory", (("memory_entries", "history"),)),
+    "intent": Row("IntentVLA-mini (K = 16)", "intent", (("history_k", 16),)),
+    "intent_k8": Row("IntentVLA-mini, K = 8", "intent", (("history_k", 8),)),
+    "intent_k24": Row("IntentVLA-mini, K = 24", "intent", (("history_k", 24),)),
+    "intent_cnn": Row("IntentVLA-mini, cnn history encoder", "intent", (("history_encoder", "cnn"),)),
+    "intent_current": Row("history encoder on the current frame only", "intent", (("history_window", "current"),)),
+    "intent_no_token": Row("history fusion only, no intent token", "intent", (("use_intent_token", False),)),
+    "oracle": Row("oracle intent (a ceiling)", "oracle"),
+}
+
+# A group of tasks is a family name, a task name or 'default'; the families in the paper's order.
+FAMILY_GROUPS = ("back_and_forth", "crossing_path", "bimanual", "multi_goal")
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    """A table: rows x groups of tasks, at a cue lag (0: each task's benchmark lag) and r."""
+
+    title: str
+    rows: tuple
+    groups: tuple = FAMILY_GROUPS
+    cue_lags: tuple = (0,)
+    replans: tuple = (4,)
+    paper: str = ""  # the paper's numbers this table mirrors
+
+
+TABLES = {
+    "main": Table("AliasBench-mini (paper: AliasBench results)",
+                  ("frame", "raw_last4", "raw_uniform", "memory", "memory_gphi", "intent", "oracle"),
+                  paper="frame-only 9.0, last 4 10.4, 4 of 16 28.1, last 8 / 16 out of memory, "
+                        "MemoryVLA 14.9, IntentVLA 45.8 (average success, %)"),
+    "lag1": Table("The tasks without a hold (cue lag 1: one past frame resolves every decision)",
+                  ("frame", "raw_last4", "raw_uniform", "memory", "intent", "oracle"),
+                  groups=("default",), cue_lags=(1,)),
+    "window": Table("History window K (paper: K = 8 / 16 / 24)", ("intent_k8", "intent", "intent_k24"),
+                    paper="average 39.9 / 45.8 / 43.7; multi-goal 27.8 / 31.3 / 35.9"),
+    "encoder": Table("History encoder (paper: VGGT 45.8 vs V-JEPA 2 38.6)", ("intent_cnn", "intent"),
+                     paper="V-JEPA 2 38.6, VGGT 45.8; VGGT ahead in every family"),
+    "components": Table("Components (paper: SimplerEnv 65.3 / 64.8 / 69.5 / 72.9)",
+                        ("frame", "intent_current", "intent_no_token", "intent"),
+                        paper="frame-only 65.3, VGGT on the current frame 64.8, fusion without the "
+                              "intent token 69.5, full 72.9"),
+    "lag_sweep": Table("Success against cue lag (one task)",
+                       ("frame", "raw_last4", "raw_uniform", "intent_k8", "intent", "intent_k24"),
+                       groups=("MoveBlockToOtherGrid",), cue_lags=(1, 4, 8, 12, 16, 20, 28)),
+    "replan": Table("P_switch against the replan interval r (trained and run at r)", ("frame", "intent"),
+                    groups=("default",), cue_lags=(1,), replans=(1, 2, 4, 6)),
+}
+TABLE_ORDER = tuple(TABLES) + ("icc", "p_switch", "efficiency")  # the last three read other tables' jobs
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One training and evaluation: a row on a group of tasks at a cue lag and r, one seed."""
+
+    row: str
+    group: str
+    cue_lag: int
+    replan: int
+    seed: int
+
+    def folder(self, runs: str) -> str:
+        lag = "bench" if self.cue_lag == 0 else str(self.cue_lag)
+        return os.path.join(runs, f"seed{self.seed}", f"{self.group}-lag{lag}-r{self.replan}", self.row)
+
+
+def jobs_of(table: Table, seeds) -> list[Job]:
+    return [Job(row, group, lag, r, seed) for seed in seeds for group in table.groups
+            for lag in table.cue_lags for r in table.replans for row in table.rows]
+
+
+FAST_GROUP = "MoveBlockToOtherGrid"  # --fast: every table on this one task
+
+
+# ----------------------------------------------------------------------------- running
+def job_config(job: Job, args) -> train_toy.TrainConfig:
+    """The TrainConfig of one job: the defaults of train_toy, the row's model settings, and the
+    suite's sizes (``--steps`` etc.; --fast makes everything tiny)."""
+    row = ROWS[job.row]
+    model = dataclasses.replace(train_toy.toy_model_config(), n_action_steps=job.replan, **dict(row.model))
+    cfg = train_toy.TrainConfig(tasks=job.group, policies=row.variant, seed=job.seed, cue_lag=job.cue_lag,
+                                out=job.folder(args.runs), model=model, figures=False,
+                                steps=args.steps, eval_episodes=args.episodes, threads=args.threads)
+    if args.fast:
+        cfg = dataclasses.replace(cfg, steps=2, n_demos=10, eval_every=2, eval_episodes=2, model_samples=2,
+                                  context_pretrain_steps=2, history_pretrain_frame_steps=2,
+                                  history_pretrain_window_steps=2)
+    return cfg
+
+
+def run_job(job: Job, args) -> tuple[list[dict], bool]:
+    """The records of one job, and whether it ran now: read back if its folder holds this
+    job's finished run, else trained (resumed from its checkpoints if it stopped part-way) and
+    evaluated."""
+    cfg = job_config(job, args)
+    results = os.path.join(cfg.out, train_toy.RESULTS_FILE)
+    read_back = os.path.exists(results) and not train_toy.run_folder_mismatch(cfg)
+    if read_back:
+        records = read_json(results)
+    elif args.render:
+        return [], False
+    else:
+        partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
+        cfg = dataclasses.replace(cfg, resume=partial)
+        records = train_toy.run(cfg)
+    keep = ("task", "policy", "seed", "code_version", "train_seconds", "eval_seconds")
+    out = []
+    for r in records:
+        rec = {k: v for k, v in r.items() if k != "config"}
+        rec.update(row=job.row, group=job.group, cue_lag=job.cue_lag, task_cue_lag=r.get("cue_lag"), replan=job.replan,
+                   train_steps_per_s=_steps_per_s(r), **{k: r.get(k) for k in keep})
+        out.append(rec)
+    return out, not read_back
+
+
+def _steps_per_s(record: dict) -> float:
+    steps = record.get("config", {}).get("train", {}).get("steps")
+    seconds = record.get("train_seconds")
+    return steps / seconds if steps and seconds and math.isfinite(seconds) and seconds > 0 else float("nan")
+
+
+def run_efficiency(args) -> list[dict]:
+    """The efficiency table's rows from bench_model.py (a fresh process per row)."""
+    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "bench_model.py"), "--json",
+           "--calls", str(3 if args.fast else 60)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+# ----------------------------------------------------------------------------- rendering
+def mean_sd(values) -> tuple[float, float, int]:
+    """Mean and sample standard deviation (ddof 1; NaN for one value) of the finite values."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
+    if v.size == 0:
+        return float("nan"), float("nan"), 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else float("nan"), int(v.size)
+
+
+def cell(values, scale: float = 1.0, digits: int = 2) -> str:
+    """'mean +- sd' of the values over seeds (just the mean for one seed, '-' for none)."""
+    m, sd, n = mean_sd(values)
+    if n == 0:
+        return "-"
+    text = f"{m * scale:.{digits}f}"
+    return text + (f" ± {sd * scale:.{digits}f}" if n > 1 else "")
+
+
+def select(records, **match) -> list[dict]:
+    return [r for r in records if all(r.get(k) == v for k, v in match.items())]
+
+
+def group_tasks(group: str) -> list[str]:
+    return train_toy.TrainConfig(tasks=group).task_ids()
+
+
+def per_seed(records, metric: str, tasks: list[str], **match) -> list[float]:
+    """The metric averaged over ``tasks`` for each seed that has all of them."""
+    out = []
+    for seed in sorted({r["seed"] for r in select(records, **match)}):
+        vals = [select(records, seed=seed, task=t, **match) for t in tasks]
+        if all(vals):
+            out.append(float(np.mean([v[0][metric] for v in vals])))
+    return out
+
+
+def short(task_id: str) -> str:
+    return toy_env.TASKS[task_id].name
+
+
+def seeds_note(records) -> str:
+    seeds = sorted({r["seed"] for r in records})
+    return f"seeds {', '.join(map(str, seeds))}" if seeds else "no seed yet"
+
+
+def render_grid(records, table: Table, metric: str = "success_rate", by_task: bool = False) -> list[str]:
+    """A markdown table: one line per row; a column per group (the average of its tasks) or,
+    with ``by_task`` or a single group, per task; then the mean over all tasks and the
+    training speed. Each cell is mean +- sd over seeds of the per-seed values."""
+    lag, groups = table.cue_lags[0], list(table.groups)
+    tasks = [t for g in groups for t in group_tasks(g)]
+    by_task = by_task or len(groups) == 1
+    columns = [(short(t), [t]) for t in tasks] if by_task else [(g, group_tasks(g)) for g in groups]
+    head = [name for name, _ in columns] + ["mean"]
+    lines = ["| row | " + " | ".join(head) + " | training steps/s |", "|" + " --- |" * (len(head) + 2)]
+    for name in table.rows:
+        recs = [r for r in records if r["row"] == name and r["cue_lag"] == lag and r["replan"] == table.replans[0]
+                and r["group"] in groups]
+        cells = [cell(per_seed(recs, metric, col_tasks)) for _, col_tasks in columns]
+        cells.append(cell(per_seed(recs, metric, tasks)))
+        speed = cell([r["train_steps_per_s"] for r in recs], digits=1)
+        lines.append(f"| {ROWS[name].label} | " + " | ".join(cells) + f" | {speed} |")
+    return lines
+
+
+def mean_of(records, row: str, metric: str = "success_rate", tasks=None, **match) -> float:
+    recs = [r for r in select(records, row=row, **match) if tasks is None or r["task"] in tasks]
+    vals = [r[metric] for r in recs if r.get(metric) is not None and math.isfinite(r[metric])]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def verdict(ok: bool | None, claim: str, numbers: str) -> str:
+    word = "not measured yet" if ok is None else ("reproduces" if ok else "does NOT reproduce")
+    return f"- {claim}: **{word}** ({numbers})"
+
+
+def noise(*means_and_ns) -> float:
+    """Two binomial standard errors of a difference of success rates (the 'within noise' band)."""
+    var = sum(p * (1 - p) / max(n, 1) for p, n in means_and_ns if math.isfinite(p))
+    return 2 * math.sqrt(var)
+
+
+def main_claims(records, table: Table) -> list[str]:
+    """The paper's claims on the main table, each checked on the records there are."""
+    recs = [r for r in select(records, cue_lag=table.cue_lags[0], replan=table.replans[0]) if r["group"] in table.groups]
+    lagged = [t for t, s in toy_env.TASKS.items() if s.benchmark_cue_lag > 4]
+    transient = [t for t, s in toy_env.TASKS.items() if s.family == "multi_goal"]
+
+    def m(row, tasks=None):
+        return mean_of(recs, row, tasks=tasks)
+
+    def known(*xs):
+        return all(math.isfinite(x) for x in xs)
+
+    out = []
+    def episodes(row, tasks):
+        return sum(r["n_episodes"] for r in select(recs, row=row) if r["task"] in tasks)
+
+    f, l4 = m("frame", lagged), m("raw_last4", lagged)
+    band = noise((f, episodes("frame", lagged)), (l4, episodes("raw_last4", lagged)))
+    out.append(verdict(abs(f - l4) <= band if known(f, l4) else None,
+                       "frame-only and last-4 within noise where the cue lag exceeds 4",
+                       f"{f:.2f} vs {l4:.2f}, noise band ±{band:.2f}"))
+    u = m("raw_uniform", lagged)
+    out.append(verdict(u > l4 if known(u, l4) else None, "4-of-16 above last-4 on the lagged tasks",
+                       f"{u:.2f} vs {l4:.2f}"))
+    i, ut = m("intent", transient), m("raw_uniform", transient)
+    out.append(verdict(i > ut if known(i, ut) else None, "IntentVLA-mini above 4-of-16 on the transient-cue tasks",
+                       f"{i:.2f} vs {ut:.2f}"))
+    means = {row: m(row) for row in table.rows}
+    o = means.pop("oracle")
+    best = max(means, key=lambda k: means[k] if math.isfinite(means[k]) else -1)
+    out.append(verdict(o >= means[best] if known(o, means[best]) else None, "oracle at or above every other row",
+                       f"oracle {o:.2f}, best other {ROWS[best].label} {means[best]:.2f}"))
+    mem, i_all = means.get("memory", float("nan")), means.get("intent", float("nan"))
+    out.append(verdict(i_all > mem > means["frame"] if known(mem, i_all, means["frame"]) else None,
+                       "frame-only < MemoryVLA-style bank < IntentVLA-mini",
+                       f"{means['frame']:.2f} < {mem:.2f} < {i_all:.2f}"))
+    return out
+
+
+def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
+    """All tables as one markdown text."""
+    wall = sum(v for v in args.job_seconds.values() if v is not None and math.isfinite(v)) / 60
+    out = ["# The paper's tables at toy scale", "",
+           f"{'Rendered' if args.render else 'Made'} by `{args.command}`"
+           f"{f' from the finished jobs under {args.runs}' if args.render else ''}; {seeds_note(records)}; {args.steps} steps per policy, "
+           f"{args.episodes} evaluation episodes per task, {args.threads or 'all'} torch thread(s) per job; "
+           "cells are mean ± sd over seeds of the per-seed values (just the mean where one seed ran). "
+           f"Wall time of the {len(args.job_seconds)} jobs, one after another: {wall:.0f} min (demos, pretraining, "
+           "training, evaluation).", ""]
+    for name in args.tables:
+        if name in ("icc", "p_switch", "efficiency"):
+            continue
+        table = args.table_specs[name]
+        recs = [r for r in records if r["row"] in table.rows]
+        out += [f"## {table.title}", ""]
+        if table.paper:
+            out += [f"Paper: {table.paper}.", ""]
+        if name == "lag_sweep":
+            out += render_lag_sweep(recs, table)
+        elif name == "replan":
+            out += render_replan(recs, table)
+        else:
+            out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
+            if name == "main":
+                out += ["", "Per task:", ""] + render_grid(recs, table, by_task=True)
+                out += [""] + main_claims(records, table) + [""] + render_cost_rows(args)
+            else:
+                out += [""] + [family_claim(recs, table, name)]
+        out.append("")
+    if "icc" in args.tables:
+        out += render_icc(records) + [""]
+    if "p_switch" in args.tables:
+        out += render_p_switch(records) + [""]
+    if "efficiency" in args.tables:
+        out += render_efficiency(efficiency) + [""]
+    return "\n".join(out)
+
+
+def family_claim(recs, table: Table, name: str) -> str:
+    rows, lag = list(table.rows), table.cue_lags[0]
+    # compared on the tasks every row has run, so that a partly run row is not set against another mean
+    common = set.intersection(*[{r["task"] for r in select(recs, row=row, cue_lag=lag)} for row in rows])
+    means = {row: mean_of(recs, row, tasks=common, cue_lag=lag) for row in rows}
+    text = ", ".join(f"{ROWS[r].label} {means[r]:.2f}" for r in rows) + f"; mean over the {len(common)} tasks all rows ran"
+    claims = {"window": ("K = 16 best on average", lambda m: m["intent"] >= max(m["intent_k8"], m["intent_k24"])),
+              "encoder": ("vggt_mini above the cnn encoder", lambda m: m["intent"] > m["intent_cnn"]),
+              "components": ("frame-only ~ current-frame-only < fusion only < full",
+                             lambda m: m["intent_current"] < m["intent_no_token"] < m["intent"]),
+              "lag1": ("every history row above frame-only (one past frame suffices)",
+                       lambda m: all(m[r] > m["frame"] for r in m if r not in ("frame",)))}
+    claim, test = claims[name]
+    ok = None if not all(math.isfinite(v) for v in means.values()) else bool(test(means))
+    return verdict(ok, claim, text)
+
+
+def render_cost_rows(args) -> list[str]:
+    """The rows not trained because of their cost (the paper's out-of-memory rows)."""
+    return ["Not trained here: last 8 and last 16 raw frames (the paper's out-of-memory rows: on this machine "
+            "they train 2 and 5 times slower per step than last 4); their inference cost is in the efficiency "
+            "table."]
+
+
+def render_lag_sweep(recs, table: Table) -> list[str]:
+    group = table.groups[0]
+    tasks = group_tasks(group)
+    lags = [lag for lag in table.cue_lags]
+    recs = select(recs, group=group, replan=table.replans[0])
+    lines = [f"Success on {', '.join(short(t) for t in tasks)} ({seeds_note(recs)}):", "",
+             "| row | " + " | ".join(f"lag {lag}" for lag in lags) + " |", "|" + " --- |" * (len(lags) + 1)]
+    for row in table.rows:
+        cells = [cell(per_seed(select(recs, row=row, cue_lag=lag), "success_rate", tasks)) for lag in lags]
+        lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
+    return lines + ["", "Figure: `lag_sweep.png`."]
+
+
+def render_replan(recs, table: Table) -> list[str]:
+    lines = [f"Closed-loop P_switch (rollout / model) and success on the default tasks ({seeds_note(recs)}):", "",
+             "| row | " + " | ".join(f"r = {r}" for r in table.replans) + " |", "|" + " --- |" * (len(table.replans) + 1)]
+    for row in table.rows:
+        cells = []
+        for r in table.replans:
+            sel = select(recs, row=row, replan=r, group=table.groups[0], cue_lag=table.cue_lags[0])
+            cells.append(f"{cell([x['p_switch_rollout'] for x in sel])} / {cell([x['p_switch_model'] for x in sel])}"
+                         f" (success {cell([x['success_rate'] for x in sel])})" if sel else "-")
+        lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
+    return lines + ["", "Figure: `p_switch_vs_r.png`."]
+
+
+PAPER_ICC = {"mean": (0.219, 0.181), "p90": (0.298, 0.233), "std": (0.093, 0.046)}
+
+
+def render_icc(records) -> list[str]:
+    """ICC-L2 of IntentVLA-mini against 4-of-16 on the main table's jobs, whole action and xy."""
+    recs = select(records, cue_lag=0, replan=4)
+    lines = ["## ICC-L2 in ambiguity windows (paper: ICC figure)", "",
+             f"IntentVLA-mini against 4-of-16 raw frames, main table's policies ({seeds_note(select(recs, row='intent'))}); "
+             "each cell 4-of-16 → IntentVLA-mini (relative change); the paper's task averages: mean 0.219 → 0.181 "
+             "(-17.6%), p90 0.298 → 0.233 (-21.7%), std 0.093 → 0.046.", "",
+             "| task | mean | p90 | std | xy mean | xy p90 |", "| --- | --- | --- | --- | --- | --- |"]
+    keys = ("icc_l2_mean", "icc_l2_p90", "icc_l2_std", "icc_l2_xy_mean", "icc_l2_xy_p90")
+    groups = [(short(t), [t]) for t in toy_env.TASKS] + [(f, group_tasks(f)) for f in FAMILY_GROUPS] + [("all tasks", list(toy_env.TASKS))]
+    for name, tasks in groups:
+        cells = []
+        for k in keys:
+            a, b = mean_of(recs, "raw_uniform", k, tasks), mean_of(recs, "intent", k, tasks)
+            cells.append("-" if not (math.isfinite(a) and math.isfinite(b)) else
+                         f"{a:.3f} → {b:.3f} ({100 * (b - a) / a:+.0f}%)" if a else f"{a:.3f} → {b:.3f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def render_p_switch(records) -> list[str]:
+    """Closed-loop P_switch grouped by M against 1 - 1/M, for every row of the main table, and
+    the mean ICC-L2 of decision pairs that switched intent against those that did not."""
+    recs = select(records, cue_lag=0, replan=4)
+    ms = sorted({int(m) for r in recs for m in r.get("p_switch_by_m", {})})
+    if not ms:
+        return ["## P_switch by M (appendix: mode switching)", "", "No decision pairs in ambiguity windows yet."]
+    lines = ["## P_switch by M (appendix: mode switching)", "",
+             f"Rollout / model P_switch per number M of intents one frame aliases, pooled over the main table's "
+             f"tasks ({seeds_note(recs)}); 1 - 1/M is what a policy that re-draws its intent uniformly would show.", "",
+             "| row | " + " | ".join(f"M = {m} (1 - 1/M = {1 - 1 / m:.2f})" for m in ms) + " | ICC-L2 switching / not |",
+             "|" + " --- |" * (len(ms) + 2)]
+    for row in TABLES["main"].rows:
+        sel = select(recs, row=row)
+        if not sel:
+            continue
+        cells = []
+        for m in ms:
+            parts = [r["p_switch_by_m"][str(m)] for r in sel if str(m) in r.get("p_switch_by_m", {})]
+            roll = _pooled(parts, "p_switch_rollout", "n_pairs")
+            model = _pooled(parts, "p_switch_model", "n_model")
+            n = sum(p["n_pairs"] for p in parts)
+            cells.append(f"{roll:.2f} / {model:.2f} (n = {n})" if n else "-")
+        sw = _pooled([r["icc_l2_by_switch"]["switch"] for r in sel if "icc_l2_by_switch" in r], "icc_l2_mean", "n")
+        no = _pooled([r["icc_l2_by_switch"]["no_switch"] for r in sel if "icc_l2_by_switch" in r], "icc_l2_mean", "n")
+        lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + f" | {sw:.3f} / {no:.3f} |")
+    return lines
+
+
+def _pooled(parts: list[dict], key: str, weight: str) -> float:
+    """The mean of ``key`` over parts, weighted by their counts ``weight`` (NaN if none)."""
+    kept = [p for p in parts if p[weight] and p[key] is not None and math.isfinite(p[key])]  # JSON: NaN -> null
+    num, den = sum(p[key] * p[weight] for p in kept), sum(p[weight] for p in kept)
+    return num / den if den else float("nan")
+
+
+def render_efficiency(rows: list[dict] | None) -> list[str]:
+    lines = ["## Inference efficiency (paper: 11.77 / 7.53 / 6.45 Hz for frame-only / IntentVLA / 16 raw frames)", ""]
+    if not rows:
+        return lines + ["Not measured yet (`--tables efficiency`)."]
+    lines += ["`python benchmarks/bench_model.py` (2 torch threads, batch 1, one process per row, median of 60 calls); "
+              "'cached' reuses each past frame's per-frame history tokens, 'uncached' runs the history encoder "
+              "on the whole window for every chunk (as the paper's VGGT does: the row to compare with 7.53 Hz).", "",
+              "| model | latency / chunk (ms) | chunks/s | peak memory (MiB) |", "| --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['name']} | {r['median_ms']:.1f} | {1000 / r['median_ms']:.1f} | {r['peak_mib']:.1f} |")
+    return lines
+
+
+def plot_figures(records, out: str, tables: dict) -> list[str]:
+    """The lag sweep and P_switch against r, from the records there are."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    table = tables.get("lag_sweep")
+    recs = [] if table is None else [r for r in records if r["group"] == table.groups[0] and r["replan"] == 4]
+    if recs:
+        tasks = group_tasks(table.groups[0])
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        for row in table.rows:
+            pts = [(lag, np.mean(v)) for lag in table.cue_lags
+                   if (v := per_seed(select(recs, row=row, cue_lag=lag), "success_rate", tasks))]
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=ROWS[row].label)
+        ax.set_xlabel("cue lag L (steps)")
+        ax.set_ylabel("closed-loop success")
+        ax.set_title(", ".join(short(t) for t in tasks), fontsize=9)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
+        fig.tight_layout()
+        written.append(os.path.join(out, "lag_sweep.png"))
+        fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
+    table = tables.get("replan")
+    recs = [] if table is None else [r for r in records if r["group"] == table.groups[0]
+                                     and r["cue_lag"] == table.cue_lags[0] and r["row"] in table.rows]
+    if recs:
+        fig, ax = plt.subplots(figsize=(4.5, 3.2))
+        for row in table.rows:
+            pts = [(r, np.mean([x["p_switch_model"] for x in sel])) for r in table.replans
+                   if (sel := select(recs, row=row, replan=r))]
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=ROWS[row].label)
+        ax.axhline(0.5, color="grey", ls=":", label="1 - 1/M, M = 2")
+        ax.set_xlabel("replan interval r")
+        ax.set_ylabel("P_switch (model)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        written.append(os.path.join(out, "p_switch_vs_r.png"))
+        fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
+    return written
+
+
+# ----------------------------------------------------------------------------- command line
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        description="Train and evaluate every row of the paper's tables at toy scale (resumable), and "
+                    "render them as markdown and figures.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(SUITE_SEEDS),
+                    help="seeds of every job (0-9 were used to develop and report the default job)")
+    ap.add_argument("--tables", nargs="+", default=list(TABLE_ORDER), choices=TABLE_ORDER,
+                    help="tables to run and render (icc and p_switch read the main table's jobs)")
+    ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS,
+                    help="run only the jobs on these families (e.g. one process per family group on a "
+                         "machine with spare cores; render from all records afterwards with no --groups)")
+    ap.add_argument("--steps", type=int, default=1000, help="optimiser steps of every policy (the same for all rows)")
+    ap.add_argument("--episodes", type=int, default=50, help="closed-loop evaluation episodes per task")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads per job (0: all cores); with 1 a second process can share a 2-core "
+                         "machine without slowing both down (its tables say so)")
+    ap.add_argument("--out", default="results/paper_tables", help="results folder: records, tables, figures")
+    ap.add_argument("--runs", default="runs/paper_tables", help="where the jobs' run folders (checkpoints) go")
+    ap.add_argument("--render", action="store_true",
+                    help="run nothing: render the tables from the jobs that have finished (e.g. after jobs "
+                         "were run by several processes with --groups)")
+    ap.add_argument("--fast", action="store_true",
+                    help="tiny everything, one group per table: runs every code path in about a minute "
+                         "(its numbers mean nothing; written under runs/paper_tables_fast by default)")
+    return ap
+
+
+def main(argv=None) -> None:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.fast:  # one seed; nothing written beside the real results
+        args.seeds = args.seeds[:1]
+        if args.out == ap.get_default("out"):
+            args.out = os.path.join("runs", "paper_tables_fast")
+        if args.runs == ap.get_default("runs"):
+            args.runs = os.path.join(args.out, "runs")
+    args.command = "python -m benchmarks.paper_tables " + " ".join(argv if argv is not None else sys.argv[1:])
+    for name in ("steps", "episodes"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name}={getattr(args, name)}; accepted: an integer >= 1")
+    tables = {n: TABLES[n] for n in args.tables if n in TABLES}
+    if ("icc" in args.tables or "p_switch" in args.tables) and "main" not in tables:
+        tables["main"] = TABLES["main"]  # they read its jobs
+    if args.fast:  # one short task for every table (so tables share jobs), one lag, two intervals
+        tables = {n: dataclasses.replace(t, groups=(FAST_GROUP,), cue_lags=t.cue_lags[:1], replans=t.replans[-2:])
+                  for n, t in tables.items()}
+    args.table_specs = tables  # the renderer reads the same grids
+    jobs = list(dict.fromkeys(j for t in tables.values() for j in jobs_of(t, args.seeds)))
+    if args.groups:
+        jobs = [j for j in jobs if j.group in args.groups]
+    os.makedirs(args.out, exist_ok=True)
+    records_path = os.path.join(args.out, "records.json")
+    seconds_path = os.path.join(args.out, "job_seconds.json")  # wall time of each job when it ran
+    stored = read_json(seconds_path) if os.path.exists(seconds_path) else {}
+    args.job_seconds = {}
+    records: list[dict] = []
+    t0 = time.time()
+    for i, job in enumerate(jobs):
+        print(f"\n=== job {i + 1}/{len(jobs)}: {job.row} on {job.group}, cue lag "
+              f"{job.cue_lag or 'benchmark'}, r = {job.replan}, seed {job.seed} "
+              f"({(time.time() - t0) / 60:.1f} min so far)", flush=True)
+        t_job, key = time.time(), job.folder("")
+        new, ran = run_job(job, args)
+        stored[key] = time.time() - t_job if ran else stored.get(key)
+        if new:
+            args.job_seconds[key] = stored[key]
+        records += new
+        write_json(records_path, records)
+        write_json(seconds_path, stored)
+        write_outputs(records, None, args)
+    efficiency_path, efficiency = os.path.join(args.out, "efficiency.json"), None
+    if "efficiency" in args.tables and args.render and os.path.exists(efficiency_path):
+        efficiency = read_json(efficiency_path)  # --render measures nothing either
+    elif "efficiency" in args.tables:
+        efficiency = run_efficiency(args)
+        write_json(efficiency_path, efficiency)
+    files = write_outputs(records, efficiency, args)
+    print(f"\n{len(jobs)} jobs in {(time.time() - t0) / 60:.1f} min; written: {', '.join(files)}")
+
+
+def write_outputs(records, efficiency, args) -> list[str]:
+    path = os.path.join(args.out, "tables.md")
+    with open(path + ".tmp", "w") as f:
+        f.write(render(records, efficiency, args) + "\n")
+    os.replace(path + ".tmp", path)
+    return [records_path_of(args), path] + plot_figures(records, args.out, args.table_specs)
+
+
+def records_path_of(args) -> str:
+    return os.path.join(args.out, "records.json")
+
+
+if __name__ == "__main__":
+    main()

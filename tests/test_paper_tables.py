@@ -1,0 +1,197 @@
+"""Tests of benchmarks/paper_tables.py and of the switches its rows use.
+
+* The renderer on fixed records: cells are mean +- sample sd over seeds of per-seed averages
+  (hand-computed here), family columns average their tasks per seed first.
+* The ablation switches change what they claim to: the fusion-only row has no evidence token,
+  the current-frame-only row's history encoder sees one frame, the faithful memory bank holds
+  q_psi's entries and follows q_psi as it trains.
+* The suite's FAST mode runs every table's code path end to end, and a second call reads every
+  finished job back instead of training it again.
+"""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import intentvla_mini as ivm
+import train_toy as tt
+from benchmarks import paper_tables as pt
+from test_model import build, make_demos, obs_of, tiny
+
+OUT_AND_BACK, COOK = "IntentVLAMini/MoveBlockOutAndBack-v0", "IntentVLAMini/CookAndReturn-v0"
+
+
+def record(row, task, seed, success, group="back_and_forth", **kw):
+    return {"row": row, "task": task, "seed": seed, "success_rate": success, "group": group, "cue_lag": 0,
+            "replan": 4, "n_episodes": 50, "train_steps_per_s": 10.0, **kw}
+
+
+def test_cell_is_mean_and_sample_sd_over_seeds():
+    assert pt.cell([0.5, 0.7]) == "0.60 ± 0.14"  # sd = sqrt(((0.1)^2 + (0.1)^2) / 1) = 0.1414
+    assert pt.cell([0.9]) == "0.90"  # one seed: the mean alone
+    assert pt.cell([]) == "-" and pt.cell([float("nan")]) == "-"
+    m, sd, n = pt.mean_sd([0.2, 0.4, 0.9])
+    assert (round(m, 6), round(sd, 6), n) == (0.5, round(math.sqrt((0.09 + 0.01 + 0.16) / 2), 6), 3)
+
+
+def test_family_cells_average_tasks_per_seed_then_over_seeds():
+    records = [record("intent", OUT_AND_BACK, 10, 0.8), record("intent", COOK, 10, 0.6),
+               record("intent", OUT_AND_BACK, 11, 1.0), record("intent", COOK, 11, 0.6),
+               record("intent", OUT_AND_BACK, 12, 0.2)]  # seed 12 lacks CookAndReturn: left out
+    assert pt.per_seed(records, "success_rate", [OUT_AND_BACK, COOK]) == [pytest.approx(0.7), pytest.approx(0.8)]
+    table = pt.Table("t", ("intent",), groups=("back_and_forth",))
+    family = pt.render_grid(records, pt.dataclasses.replace(table, groups=("back_and_forth", "crossing_path")))
+    # per-seed family means 0.7 and 0.8 -> 0.75 +- 0.07; crossing_path has no record
+    assert family[2] == "| IntentVLA-mini (K = 16) | 0.75 ± 0.07 | - | - | 10.0 ± 0.0 |"
+    by_task = pt.render_grid(records, table)
+    assert by_task[0] == "| row | MoveBlockOutAndBack | CookAndReturn | mean | training steps/s |"
+    # OutAndBack over three seeds: 0.8, 1.0, 0.2 -> 0.67 +- 0.42
+    assert by_task[2].startswith("| IntentVLA-mini (K = 16) | 0.67 ± 0.42 | 0.60 ± 0.00 | 0.75 ± 0.07 |")
+
+
+def test_claims_say_reproduces_or_not_with_the_numbers():
+    rows = {"frame": 0.1, "raw_last4": 0.12, "raw_uniform": 0.3, "memory": 0.2, "memory_gphi": 0.25,
+            "intent": 0.6, "oracle": 0.7}
+    records = [record(row, task, 10, value, group=pt.toy_env.TASKS[task].family)
+               for row, value in rows.items() for task in pt.toy_env.TASKS]
+    lines = pt.main_claims(records, pt.TABLES["main"])
+    assert all("**reproduces**" in line for line in lines), lines
+    records = [r if r["row"] != "oracle" else {**r, "success_rate": 0.5} for r in records]
+    oracle_line = next(line for line in pt.main_claims(records, pt.TABLES["main"]) if line.startswith("- oracle"))
+    assert "**does NOT reproduce**" in oracle_line and "oracle 0.50" in oracle_line and "0.60" in oracle_line
+    assert "not measured yet" in pt.main_claims([], pt.TABLES["main"])[0]
+
+
+# ----------------------------------------------------------------------------- the switches
+def test_fusion_only_row_has_no_evidence_token():
+    full, data, _ = build("intent")
+    fusion_only, data_f, _ = build("intent", use_intent_token=False)
+    batch = full.model_batch(data.batch(torch.arange(3)))
+    with torch.no_grad():
+        n_full = full.model.encode_context(batch)[0].shape[1]
+        n_fusion = fusion_only.model.encode_context(fusion_only.model_batch(data_f.batch(torch.arange(3))))[0].shape[1]
+        n_frame = ivm.IntentVLAPolicy(tiny("frame")).model.encode_context(batch)[0].shape[1]
+    assert n_fusion == n_frame == n_full - 1  # F'_t alone: the context of frame-only, fused
+    assert dict(pt.ROWS["intent_no_token"].model) == {"use_intent_token": False}
+
+
+def test_current_frame_only_row_reads_one_frame_the_current_one():
+    policy, data, demos = build("intent", history_window="current")
+    tokens = data.batch(torch.tensor([5]))["history_tokens"]
+    assert tokens.shape[1] == 1  # one frame: o_t itself
+    torch.testing.assert_close(tokens[0, 0], data.frame_tokens[5])
+    assert dict(pt.ROWS["intent_current"].model) == {"history_window": "current"}
+
+
+def test_memory_bank_holds_q_psi_entries_that_follow_training():
+    policy, data, demos = build("memory")  # memory_entries='context', the default
+    assert policy.model.history_encoder is None  # no g_phi in the faithful MemoryVLA bank
+    entries = policy.memory_entries(demos["images"], demos["proprio"], data.instruction_ids)
+    assert entries.shape == (len(demos["images"]), ivm.N_SPECIAL, policy.config.d_model)
+    bank_before = data.memory[0].clone()
+    torch.testing.assert_close(bank_before[3, 0], entries[0])  # row t = 3 holds steps 0, 1, 2
+    opt = torch.optim.SGD(policy.parameters(), lr=0.5)
+    policy.compute_loss(data.sample(torch.Generator().manual_seed(0))).backward()
+    opt.step()
+    data.refresh_memory(policy)
+    assert not torch.allclose(data.memory[0], bank_before)
+    gphi, data_g, _ = build("memory", memory_entries="history")
+    assert data_g.memory[0].shape[-1] == gphi.config.history_dim and gphi.model.history_encoder is not None
+    with pytest.raises(ValueError, match=r"memory_entries='intent/context'; accepted: a memory policy"):
+        build("intent")[0].memory_entries(demos["images"], demos["proprio"], data.instruction_ids)
+
+
+def test_memory_bank_of_g_phi_tokens_matches_select_action():
+    policy, data, demos = build("memory", memory_entries="history")
+    policy.reset()
+    for t in range(10):
+        frame = policy._observe([obs_of(demos, t)])[0]
+        live, train = policy._inference_batch(frame, policy.rollout), data.batch(torch.tensor([t]))
+        for k in ("memory_tokens", "memory_age", "memory_mask"):
+            torch.testing.assert_close(live[k].to(train[k].dtype), train[k], msg=f"{k} at t={t}")
+        policy.select_action(obs_of(demos, t))
+
+
+def test_training_at_the_benchmark_cue_lag(tmp_path):
+    cfg = tt.TrainConfig(cue_lag=0)
+    assert [cfg.task_cue_lag(t) for t in cfg.task_ids()] == [8, 8]
+    for bad in (101, -1):
+        with pytest.raises(ValueError, match=rf"cue_lag={bad}; accepted: 0 \(each task at its benchmark lag\) or an int in \[1, 100\]"):
+            tt.TrainConfig(cue_lag=bad).validate()
+
+
+# ----------------------------------------------------------------------------- the command
+def test_fast_mode_runs_every_table_and_a_second_call_reads_the_jobs_back(tmp_path, monkeypatch):
+    out = str(tmp_path / "tables")
+    pt.main(["--fast", "--out", out])
+    text = open(os.path.join(out, "tables.md")).read()
+    for heading in ("AliasBench-mini", "cue lag 1", "History window K", "History encoder", "Components",
+                    "Success against cue lag", "replan interval", "ICC-L2", "P_switch by M", "Inference efficiency"):
+        assert heading in text, heading
+    records = json.load(open(os.path.join(out, "records.json")))
+    rows = {r["row"] for r in records}
+    assert rows == {name for t in pt.TABLES.values() for name in t.rows}
+    assert {r["replan"] for r in records} == {4, 6} and {r["cue_lag"] for r in records} == {0, 1}
+    assert all(np.isfinite(r["success_rate"]) and "icc_l2_xy_mean" in r and "p_switch_by_m" in r for r in records)
+    efficiency = json.load(open(os.path.join(out, "efficiency.json")))
+    assert {r["name"] for r in efficiency} >= {"intent (K = 16), cached", "intent (K = 16), uncached"}
+    assert os.path.exists(os.path.join(out, "lag_sweep.png")) and os.path.exists(os.path.join(out, "p_switch_vs_r.png"))
+
+    def no_training(cfg):
+        raise AssertionError(f"{cfg.out} was trained again")
+
+    monkeypatch.setattr(tt, "run", no_training)
+    pt.main(["--fast", "--out", out, "--tables", "main", "window", "icc"])
+    assert len(json.load(open(os.path.join(out, "records.json")))) == 9  # 7 main rows + K = 8, 24
+    empty = str(tmp_path / "empty")  # --render runs nothing: no finished job there, no record
+    pt.main(["--fast", "--render", "--out", empty, "--tables", "main"])
+    assert json.load(open(os.path.join(empty, "records.json"))) == []
+    assert "| frame-only | - | - |" in open(os.path.join(empty, "tables.md")).read()
+
+
+# ----------------------------------------------------------------------------- the committed results
+RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "paper_tables")
+
+
+def committed_records() -> list[dict]:
+    with open(os.path.join(RESULTS, "records.json")) as f:
+        return json.load(f)
+
+
+def test_committed_tables_render_from_the_committed_records():
+    """tables.md is what the renderer makes of records.json (no number typed by hand)."""
+    text = open(os.path.join(RESULTS, "tables.md")).read()
+    records = committed_records()
+    assert {r["seed"] for r in records}.isdisjoint(range(10)), "the suite runs on seeds nobody tuned on"
+    for name in ("main", "window"):
+        for line in pt.render_grid(records, pt.TABLES[name])[2:]:
+            assert line in text, line
+
+
+def test_readme_paper_tables_are_the_committed_ones():
+    readme = open(os.path.join(os.path.dirname(RESULTS), "..", "README.md")).read()
+    section = readme[readme.index("## The paper's tables at toy scale"):]
+    section = section[: section.index("\n## ", 5)]
+    text = open(os.path.join(RESULTS, "tables.md")).read()
+    lines = [line for line in section.splitlines() if line.startswith("| ") and "---" not in line
+             and not line.startswith("| row |") and not line.startswith("| task |") and not line.startswith("| model |")]
+    assert len(lines) >= 7
+    for line in lines:
+        assert line in text, line
+
+
+@pytest.mark.slow
+def test_one_job_of_the_main_table_reproduces_its_record(tmp_path, monkeypatch):
+    """Reruns IntentVLA-mini on the multi-goal family at the benchmark lags (seed 10, about
+    6 minutes on 2 cores) and compares with the committed record."""
+    monkeypatch.chdir(os.path.dirname(RESULTS) + "/..")
+    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
+    records, ran = pt.run_job(pt.Job("intent", "multi_goal", 0, 4, 10), args)
+    assert ran
+    for r in records:
+        stored = next(c for c in committed_records() if c["row"] == "intent" and c["task"] == r["task"]
+                      and c["seed"] == 10 and c["cue_lag"] == 0 and c["replan"] == 4)
+        assert abs(r["success_rate"] - stored["success_rate"]) <= 0.15, r["task"]
