@@ -15,7 +15,7 @@ table is rendered again from all the records there are:
     <out>/records.json   one record per seed, row, task (train_toy's record, config left out)
     <out>/tables.md      the tables: mean +- sd over seeds per task, per family and overall,
                          and a line per table saying whether the paper's ordering reproduces
-    <out>/*.png          the lag sweep, P_switch against r, ICC-L2 of switching decisions
+    <out>/*.png          the main table's success per family, the lag sweep, P_switch against r
 
 The efficiency table is ``benchmarks/bench_model.py`` (its own process per row), run at the end
 and rendered beside the others. Numbers of ``--fast`` mean nothing: it exists so that CI runs
@@ -483,6 +483,25 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
     import matplotlib.pyplot as plt
 
     written = []
+    table = tables.get("main")
+    recs = [] if table is None else [r for r in records if r["row"] in table.rows and r["group"] in table.groups
+                                     and r["cue_lag"] == table.cue_lags[0] and r["replan"] == table.replans[0]]
+    if recs:  # success per group and row, as the main table's first grid
+        groups = [g for g in table.groups if any(r["group"] == g for r in recs)]
+        fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(groups), 3.2))
+        width = 0.8 / len(table.rows)
+        for j, row in enumerate(table.rows):
+            ys = [np.mean(per_seed(recs, "success_rate", group_tasks(g), row=row) or [np.nan]) for g in groups]
+            ax.bar(np.arange(len(groups)) + (j - (len(table.rows) - 1) / 2) * width, ys, width, label=ROWS[row].label)
+        ax.set_xticks(np.arange(len(groups)), groups, fontsize=8)
+        ax.set_ylim(0, 1.45)  # room for the legend above the bars
+        ax.set_yticks(np.linspace(0, 1, 6))
+        ax.set_ylabel("closed-loop success")
+        ax.legend(fontsize=6, ncol=3, loc="upper center")
+        fig.tight_layout()
+        written.append(os.path.join(out, "main.png"))
+        fig.savefig(written[-1], dpi=120)
+        plt.close(fig)
     table = tables.get("lag_sweep")
     recs = [] if table is None else [r for r in records if r["group"] == table.groups[0] and r["replan"] == 4]
     if recs:
