@@ -148,7 +148,7 @@ def test_a_history_encoder_of_the_wrong_size_fails_at_construction(plug, kwargs,
     with pytest.raises(ValueError, match=r"history encoder 'wrong': " + pattern):
         ivm.IntentVLAPolicy(tiny(history_encoder="wrong", history_encoder_kwargs=kwargs))
     with pytest.raises(ValueError, match=r"history_encoder='wrong'; accepted: one with per-frame tokens"):
-        ivm.IntentVLAPolicy(tiny("memory", history_encoder="wrong", history_encoder_kwargs={"tokens_per_frame": 5}))
+        ivm.IntentVLAPolicy(tiny("memory", memory_entries="history", history_encoder="wrong", history_encoder_kwargs={"tokens_per_frame": 5}))
 
 
 def test_a_whole_window_encoder_trains_on_window_frames(plug):
