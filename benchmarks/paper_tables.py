@@ -39,7 +39,6 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
 import train_toy  # noqa: E402
 from run_utils import read_json, write_json  # noqa: E402
@@ -170,12 +169,11 @@ def run_job(job: Job, args) -> tuple[list[dict], bool]:
         partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
         cfg = dataclasses.replace(cfg, resume=partial)
         records = train_toy.run(cfg)
-    keep = ("task", "policy", "seed", "code_version", "train_seconds", "eval_seconds")
     out = []
     for r in records:
         rec = {k: v for k, v in r.items() if k != "config"}
         rec.update(row=job.row, group=job.group, cue_lag=job.cue_lag, task_cue_lag=r.get("cue_lag"), replan=job.replan,
-                   train_steps_per_s=_steps_per_s(r), **{k: r.get(k) for k in keep})
+                   train_steps_per_s=_steps_per_s(r))
         out.append(rec)
     return out, not read_back
 
@@ -203,13 +201,12 @@ def mean_sd(values) -> tuple[float, float, int]:
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else float("nan"), int(v.size)
 
 
-def cell(values, scale: float = 1.0, digits: int = 2) -> str:
+def cell(values, digits: int = 2) -> str:
     """'mean +- sd' of the values over seeds (just the mean for one seed, '-' for none)."""
     m, sd, n = mean_sd(values)
     if n == 0:
         return "-"
-    text = f"{m * scale:.{digits}f}"
-    return text + (f" ± {sd * scale:.{digits}f}" if n > 1 else "")
+    return f"{m:.{digits}f}" + (f" ± {sd:.{digits}f}" if n > 1 else "")
 
 
 def select(records, **match) -> list[dict]:
@@ -341,7 +338,7 @@ def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
             out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
             if name == "main":
                 out += ["", "Per task:", ""] + render_grid(recs, table, by_task=True)
-                out += [""] + main_claims(records, table) + [""] + render_cost_rows(args)
+                out += [""] + main_claims(records, table) + [""] + render_cost_rows()
             else:
                 out += [""] + [family_claim(recs, table, name)]
         out.append("")
@@ -371,7 +368,7 @@ def family_claim(recs, table: Table, name: str) -> str:
     return verdict(ok, claim, text)
 
 
-def render_cost_rows(args) -> list[str]:
+def render_cost_rows() -> list[str]:
     """The rows not trained because of their cost (the paper's out-of-memory rows)."""
     return ["Not trained here: last 8 and last 16 raw frames (the paper's out-of-memory rows: on this machine "
             "they train 2 and 5 times slower per step than last 4); their inference cost is in the efficiency "
@@ -403,8 +400,6 @@ def render_replan(recs, table: Table) -> list[str]:
         lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
     return lines + ["", "Figure: `p_switch_vs_r.png`."]
 
-
-PAPER_ICC = {"mean": (0.219, 0.181), "p90": (0.298, 0.233), "std": (0.093, 0.046)}
 
 
 def render_icc(records) -> list[str]:
@@ -629,11 +624,7 @@ def write_outputs(records, efficiency, args) -> list[str]:
     with open(path + ".tmp", "w") as f:
         f.write(render(records, efficiency, args) + "\n")
     os.replace(path + ".tmp", path)
-    return [records_path_of(args), path] + plot_figures(records, args.out, args.table_specs)
-
-
-def records_path_of(args) -> str:
-    return os.path.join(args.out, "records.json")
+    return [os.path.join(args.out, "records.json"), path] + plot_figures(records, args.out, args.table_specs)
 
 
 if __name__ == "__main__":
