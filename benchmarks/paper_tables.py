@@ -231,6 +231,25 @@ def short(task_id: str) -> str:
     return toy_env.TASKS[task_id].name
 
 
+def complete_seeds(records, table: Table) -> list[int]:
+    """The seeds on which every job of ``table`` has finished (a record for each of its tasks):
+    a table averages these only, so that no row's mean is over other seeds than another's."""
+    have = {(r["row"], r["task"], r["cue_lag"], r["replan"], r["seed"]) for r in records}
+    need = [(row, task, lag, r) for row in table.rows for g in table.groups for task in group_tasks(g)
+            for lag in table.cue_lags for r in table.replans]
+    return [s for s in sorted({r["seed"] for r in records}) if all((*k, s) in have for k in need)]
+
+
+def table_records(records, table: Table) -> tuple[list[dict], list[str]]:
+    """The records a table shows: its rows on its complete seeds; while no seed is complete, every
+    finished job of its rows, with a line saying so."""
+    recs = [r for r in records if r["row"] in table.rows]
+    seeds = complete_seeds(recs, table)
+    if seeds:
+        return [r for r in recs if r["seed"] in seeds], []
+    return recs, ["Partly run: no seed has every job of this table yet; cells are over the jobs finished so far.", ""]
+
+
 def seeds_note(records) -> str:
     seeds = sorted({r["seed"] for r in records})
     return f"seeds {', '.join(map(str, seeds))}" if seeds else "no seed yet"
@@ -326,10 +345,11 @@ def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
         if name in ("icc", "p_switch", "efficiency"):
             continue
         table = args.table_specs[name]
-        recs = [r for r in records if r["row"] in table.rows]
+        recs, partly = table_records(records, table)
         out += [f"## {table.title}", ""]
         if table.paper:
             out += [f"Paper: {table.paper}.", ""]
+        out += partly
         if name == "lag_sweep":
             out += render_lag_sweep(recs, table)
         elif name == "replan":
@@ -338,14 +358,15 @@ def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
             out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
             if name == "main":
                 out += ["", "Per task:", ""] + render_grid(recs, table, by_task=True)
-                out += [""] + main_claims(records, table) + [""] + render_cost_rows()
+                out += [""] + main_claims(recs, table) + [""] + render_cost_rows()
             else:
                 out += [""] + [family_claim(recs, table, name)]
         out.append("")
-    if "icc" in args.tables:
-        out += render_icc(records) + [""]
+    main_recs = table_records(records, args.table_specs["main"])[0] if "main" in args.table_specs else records
+    if "icc" in args.tables:  # both read the main table's jobs, on its complete seeds
+        out += render_icc(main_recs) + [""]
     if "p_switch" in args.tables:
-        out += render_p_switch(records) + [""]
+        out += render_p_switch(main_recs) + [""]
     if "efficiency" in args.tables:
         out += render_efficiency(efficiency) + [""]
     return "\n".join(out)
@@ -472,14 +493,15 @@ def render_efficiency(rows: list[dict] | None) -> list[str]:
 
 
 def plot_figures(records, out: str, tables: dict) -> list[str]:
-    """The lag sweep and P_switch against r, from the records there are."""
+    """The main table's success per family, the lag sweep and P_switch against r, each from its
+    table's records (``table_records``)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     written = []
     table = tables.get("main")
-    recs = [] if table is None else [r for r in records if r["row"] in table.rows and r["group"] in table.groups
+    recs = [] if table is None else [r for r in table_records(records, table)[0] if r["group"] in table.groups
                                      and r["cue_lag"] == table.cue_lags[0] and r["replan"] == table.replans[0]]
     if recs:  # success per group and row, as the main table's first grid
         groups = [g for g in table.groups if any(r["group"] == g for r in recs)]
@@ -498,7 +520,8 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
         fig.savefig(written[-1], dpi=120)
         plt.close(fig)
     table = tables.get("lag_sweep")
-    recs = [] if table is None else [r for r in records if r["group"] == table.groups[0] and r["replan"] == 4]
+    recs = [] if table is None else [r for r in table_records(records, table)[0]
+                                     if r["group"] == table.groups[0] and r["replan"] == 4]
     if recs:
         tasks = group_tasks(table.groups[0])
         fig, ax = plt.subplots(figsize=(5, 3.2))
@@ -517,8 +540,8 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
         fig.savefig(written[-1], dpi=120)
         plt.close(fig)
     table = tables.get("replan")
-    recs = [] if table is None else [r for r in records if r["group"] == table.groups[0]
-                                     and r["cue_lag"] == table.cue_lags[0] and r["row"] in table.rows]
+    recs = [] if table is None else [r for r in table_records(records, table)[0] if r["group"] == table.groups[0]
+                                     and r["cue_lag"] == table.cue_lags[0]]
     if recs:
         fig, ax = plt.subplots(figsize=(4.5, 3.2))
         for row in table.rows:

@@ -52,6 +52,19 @@ def test_family_cells_average_tasks_per_seed_then_over_seeds():
     assert by_task[2].startswith("| IntentVLA-mini (K = 16) | 0.67 ± 0.42 | 0.60 ± 0.00 | 0.75 ± 0.07 |")
 
 
+def test_a_table_averages_only_the_seeds_on_which_every_row_finished():
+    table = pt.Table("t", ("frame", "intent"), groups=("back_and_forth",))
+    both = [record(row, task, seed, 0.5) for row in ("frame", "intent") for task in (OUT_AND_BACK, COOK)
+            for seed in (10, 11)]
+    extra = [record("intent", OUT_AND_BACK, 12, 0.9), record("intent", COOK, 12, 0.9)]  # frame not run on 12
+    assert pt.complete_seeds(both + extra, table) == [10, 11]
+    recs, partly = pt.table_records(both + extra + [record("oracle", COOK, 10, 1.0)], table)
+    assert sorted({(r["row"], r["seed"]) for r in recs}) == [(row, s) for row in ("frame", "intent") for s in (10, 11)]
+    assert partly == []
+    recs, partly = pt.table_records(extra, table)  # no seed complete: what there is, said so
+    assert recs == extra and partly[0].startswith("Partly run")
+
+
 def test_claims_say_reproduces_or_not_with_the_numbers():
     rows = {"frame": 0.1, "raw_last4": 0.12, "raw_uniform": 0.3, "memory": 0.2, "memory_gphi": 0.25,
             "intent": 0.6, "oracle": 0.7}
