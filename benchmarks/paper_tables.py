@@ -139,6 +139,12 @@ FAST_GROUP = "MoveBlockToOtherGrid"  # --fast: every table on this one task
 
 
 # ----------------------------------------------------------------------------- running
+def jobs_to_run(tables: dict, seeds, groups=None, rows=None) -> list[Job]:
+    """The tables' jobs, each once (tables share jobs), optionally only those on ``groups`` or of ``rows``."""
+    jobs = list(dict.fromkeys(j for t in tables.values() for j in jobs_of(t, seeds)))
+    return [j for j in jobs if (not groups or j.group in groups) and (not rows or j.row in rows)]
+
+
 def job_config(job: Job, args) -> train_toy.TrainConfig:
     """The TrainConfig of one job: the defaults of train_toy, the row's model settings, and the
     suite's sizes (``--steps`` etc.; --fast makes everything tiny)."""
@@ -573,6 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS,
                     help="run only the jobs on these families (e.g. one process per family group on a "
                          "machine with spare cores; render from all records afterwards with no --groups)")
+    ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
+                    help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows, or split a "
+                         "one-task table such as lag_sweep over processes)")
     ap.add_argument("--steps", type=int, default=1000, help="optimiser steps of every policy (the same for all rows)")
     ap.add_argument("--episodes", type=int, default=50, help="closed-loop evaluation episodes per task")
     ap.add_argument("--threads", type=int, default=0,
@@ -582,7 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--runs", default="runs/paper_tables", help="where the jobs' run folders (checkpoints) go")
     ap.add_argument("--render", action="store_true",
                     help="run nothing: render the tables from the jobs that have finished (e.g. after jobs "
-                         "were run by several processes with --groups)")
+                         "were run by several processes with --groups or --rows)")
     ap.add_argument("--fast", action="store_true",
                     help="tiny everything, one group per table: runs every code path in about a minute "
                          "(its numbers mean nothing; written under runs/paper_tables_fast by default)")
@@ -609,9 +618,7 @@ def main(argv=None) -> None:
         tables = {n: dataclasses.replace(t, groups=(FAST_GROUP,), cue_lags=t.cue_lags[:1], replans=t.replans[-2:])
                   for n, t in tables.items()}
     args.table_specs = tables  # the renderer reads the same grids
-    jobs = list(dict.fromkeys(j for t in tables.values() for j in jobs_of(t, args.seeds)))
-    if args.groups:
-        jobs = [j for j in jobs if j.group in args.groups]
+    jobs = jobs_to_run(tables, args.seeds, args.groups, args.rows)
     os.makedirs(args.out, exist_ok=True)
     records_path = os.path.join(args.out, "records.json")
     seconds_path = os.path.join(args.out, "job_seconds.json")  # wall time of each job when it ran

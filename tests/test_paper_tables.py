@@ -65,6 +65,16 @@ def test_a_table_averages_only_the_seeds_on_which_every_row_finished():
     assert recs == extra and partly[0].startswith("Partly run")
 
 
+def test_jobs_are_shared_between_tables_and_split_by_group_or_row():
+    tables = {n: pt.TABLES[n] for n in ("main", "window", "encoder")}
+    jobs = pt.jobs_to_run(tables, [10])
+    assert len(jobs) == 4 * (7 + 2 + 1)  # window and encoder reuse main's K = 16 jobs
+    assert {j.group for j in pt.jobs_to_run(tables, [10], groups=["bimanual"])} == {"bimanual"}
+    some = pt.jobs_to_run(tables, [10, 11], rows=["frame", "intent_k8"])
+    assert sorted({(j.row, j.seed) for j in some}) == [("frame", 10), ("frame", 11), ("intent_k8", 10), ("intent_k8", 11)]
+    assert len(pt.jobs_to_run({"lag_sweep": pt.TABLES["lag_sweep"]}, [10], rows=["intent"])) == 7  # one per lag
+
+
 def test_claims_say_reproduces_or_not_with_the_numbers():
     rows = {"frame": 0.1, "raw_last4": 0.12, "raw_uniform": 0.3, "memory": 0.2, "memory_gphi": 0.25,
             "intent": 0.6, "oracle": 0.7}

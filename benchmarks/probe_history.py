@@ -1,0 +1,138 @@
+"""What a trained policy's frozen history encoder keeps of the cue: linear probes of the intent.
+
+At each decision of the expert demos (the last step of an episode's last ambiguity window,
+where the frame alone cannot tell the intents apart), a linear classifier is fitted to predict the episode's
+intent from one input at a time, on three quarters of the episodes, and scored on the rest:
+
+    current frame, g_phi tokens   the 5 per-frame tokens of o_t alone (a control: chance level)
+    window, pixels g_phi sees     the K window frames, downsampled to g_phi's input size
+    window, g_phi per-frame       the K frames' 5 tokens each, before the cross-frame stage
+    window, U_t                   g_phi's output, what the fusion attends to
+
+A probe near 1 on the pixels and near chance on U_t says the cue is in the window but the
+encoder drops it; near 1 on U_t says the code holds the cue and the policy does not use it.
+The probes read only where the control sits at chance: across episodes the layout varies, and
+where it correlates with the intent the current frame predicts it without any history (the
+script says so for such a task). Probes are linear and fitted on about 150 decisions, so a
+miss of the pixel probe means "not linearly in the raw pixels", not "not in the window".
+
+    python -m benchmarks.probe_history runs/paper_tables/seed10/multi_goal-lagbench-r4/intent
+
+The argument is a run folder of ``train_toy.py`` (its ``run.json`` names the tasks, seed and
+cue lag; the policy is read from its ``intent/`` folder). This file only measures; nothing in
+it trains a policy.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import intentvla_mini as ivm  # noqa: E402
+import train_toy  # noqa: E402
+
+
+def decision_rows(demos) -> np.ndarray:
+    """One row per episode: the last row of its last ambiguity window, the decision that a
+    history must resolve. (A transient-cue episode's first window, before the cue, cannot be
+    resolved by any history: the cue is still to come.)"""
+    amb = np.flatnonzero(np.asarray(demos.ambiguous, bool))
+    last = {}
+    for r in amb:
+        last[int(demos.episode[r])] = r
+    return np.asarray(sorted(last.values()), dtype=np.int64)
+
+
+def probe_accuracy(x: np.ndarray, y: np.ndarray, train: np.ndarray, weight_decay: float = 1e-2,
+                   iters: int = 200) -> float:
+    """Held-out accuracy of a multinomial logistic regression (L2 ``weight_decay``) fitted on the
+    ``train`` rows of standardised features x (N, D) to labels y (N,)."""
+    x = torch.as_tensor(x, dtype=torch.float32).flatten(1)
+    mu, sd = x[train].mean(0), x[train].std(0) + 1e-6
+    x = (x - mu) / sd
+    y = torch.as_tensor(y, dtype=torch.long)
+    n_cls = int(y.max()) + 1
+    w = torch.zeros(x.shape[1], n_cls, requires_grad=True)
+    b = torch.zeros(n_cls, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=iters, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = F.cross_entropy(x[train] @ w + b, y[train]) + weight_decay * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    test = ~train
+    with torch.no_grad():
+        return float(((x[test] @ w + b).argmax(1) == y[test]).float().mean())
+
+
+def probe_task(policy: ivm.IntentVLAPolicy, demos) -> dict:
+    """The four probes' held-out accuracies on one task's demos, with chance and counts."""
+    cfg, enc = policy.config, policy.model.history_encoder
+    rows = decision_rows(demos)
+    if len(rows) == 0:
+        raise ValueError(f"{demos.task_id}: the demos have no ambiguity window to probe")
+    spec = cfg.encoder_window()
+    window = ivm.history_indices(demos.episode, demos.step, spec)[rows]  # (N, K) dataset rows
+    frames = policy.prepare_images(demos.images[np.unique(np.concatenate([window.ravel(), rows]))], "images")
+    index = {r: i for i, r in enumerate(np.unique(np.concatenate([window.ravel(), rows])))}
+    with torch.no_grad():
+        tokens = policy.encode_history_frames(frames)  # (n, 5, d_h)
+        pixels = enc.downsample(frames)  # what g_phi's per-frame stage reads
+        w = torch.as_tensor(np.vectorize(index.get)(window))
+        cur = torch.as_tensor([index[r] for r in rows])
+        u = enc.mix(tokens[w])
+    y = np.asarray(demos.intent)[rows]
+    episodes = demos.episode[rows]
+    train = torch.as_tensor(episodes < np.quantile(np.unique(episodes), 0.75))
+    feats = {"current frame, g_phi tokens": tokens[cur], "window, pixels g_phi sees": pixels[w],
+             "window, g_phi per-frame": tokens[w], "window, U_t": u}
+    test_y = y[~train.numpy()]
+    return {"task": demos.task_id, "n_decisions": len(rows), "n_test": int((~train).sum()),
+            "window_frames": int(spec.n_frames), "pixels_side": int(pixels.shape[-1]),
+            "chance": float(np.bincount(test_y).max() / len(test_y)),
+            **{name: probe_accuracy(f.numpy(), y, train) for name, f in feats.items()}}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", help="a train_toy.py run folder with run.json and an intent/ policy folder")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    args = ap.parse_args(argv)
+    policy_dir, run_json = os.path.join(args.run, "intent"), os.path.join(args.run, "run.json")
+    for path in (policy_dir, run_json):
+        if not os.path.exists(path):
+            ap.error(f"{path} does not exist; accepted: a train_toy.py run folder of an intent policy")
+    torch.set_num_threads(args.threads)
+    settings = json.load(open(run_json))["settings"]
+    cfg = train_toy.TrainConfig(**{k: v for k, v in settings.items() if k != "model"})
+    policy = ivm.IntentVLAPolicy.from_pretrained(policy_dir)
+    policy.model.eval()
+    demos = train_toy.load_demos(cfg.task_ids(), cfg)
+    results = [probe_task(policy, d) for d in demos.values()]
+    names = [k for k in results[0] if k.startswith(("current", "window,"))]
+    print(f"Held-out accuracy of linear probes of the intent at the demos' decisions ({args.run}):\n")
+    print("| task | decisions (test) | chance | " + " | ".join(names) + " |")
+    print("|" + " --- |" * (len(names) + 3))
+    for r in results:
+        print(f"| {r['task'].split('/')[-1]} | {r['n_decisions']} ({r['n_test']}) | {r['chance']:.2f} | "
+              + " | ".join(f"{r[n]:.2f}" for n in names) + " |")
+    print(f"\nwindow: {results[0]['window_frames']} frames; pixels at {results[0]['pixels_side']} px")
+    for r in results:  # the control must sit at chance for the window probes to isolate the history
+        if r["current frame, g_phi tokens"] > r["chance"] + 0.1:
+            print(f"note: on {r['task']} the current frame alone predicts the intent above chance (the layout "
+                  "differs between episodes and correlates with it), so these probes do not isolate what "
+                  "the history adds there")
+
+
+if __name__ == "__main__":
+    main()

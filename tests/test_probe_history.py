@@ -1,0 +1,26 @@
+"""Tests of benchmarks/probe_history.py: the decision rows it probes and the probe itself."""
+import numpy as np
+import pytest
+import torch
+
+from benchmarks import probe_history as ph
+
+
+class FakeDemos:
+    episode = np.array([0, 0, 0, 0, 0, 1, 1, 1, 1])
+    ambiguous = np.array([1, 0, 1, 1, 0, 1, 1, 0, 0], bool)  # episode 0: windows [0] and [2, 3]
+
+
+def test_decision_is_the_last_row_of_each_episodes_last_ambiguity_window():
+    assert ph.decision_rows(FakeDemos()).tolist() == [3, 6]
+
+
+def test_probe_is_right_on_separable_labels_and_near_chance_on_noise():
+    rng = np.random.default_rng(0)
+    y = rng.integers(3, size=400)
+    x = rng.normal(size=(400, 20))
+    train = torch.as_tensor(np.arange(400) < 300)
+    separable = x.copy()
+    separable[:, 0] += 10 * y  # one feature carries the label (classes 10 sd apart)
+    assert ph.probe_accuracy(separable, y, train) > 0.95
+    assert ph.probe_accuracy(x, y, train) == pytest.approx(1 / 3, abs=0.15)
