@@ -15,7 +15,7 @@ episode is filed under one failure mode:
     ran out of steps       none of the above: still on its way when the step limit came
 
     python benchmarks/failure_traces.py runs/default/intent --task MoveBlockOutAndBack \\
-        [--seed 0] [--episodes 50] [--num-inference-steps 4 8] [--n-action-steps 4 2] [--show 3]
+        [--seed 0] [--episodes 50] [--cue-lag 1] [--num-inference-steps 4 8] [--n-action-steps 4 2] [--show 3]
 
 ``--num-inference-steps`` and ``--n-action-steps`` take several values: every combination is
 evaluated on the same episodes and one line per combination is printed (success, the count per
@@ -43,9 +43,9 @@ REACH_TOL = 2 * toy_env.MAX_SPEED  # "came within reach of B": one or two steps 
 
 
 @torch.no_grad()
-def traced_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int) -> dict:
+def traced_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, cue_lag: int = 1) -> dict:
     """One closed-loop episode (seeded as ``evaluation.evaluate`` does) with its state per step."""
-    env = toy_env.make_env(task_id)
+    env = toy_env.make_env(task_id, cue_lag=cue_lag)
     spec = toy_env.TASKS[task_id]
     torch.manual_seed(seed)
     obs, info = env.reset(seed=seed)
@@ -117,6 +117,9 @@ def main(argv=None) -> None:
     ap.add_argument("--task", default="MoveBlockOutAndBack", help="task id or bare name")
     ap.add_argument("--seed", type=int, default=0, help="the run's seed (picks the eval episodes)")
     ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per setting")
+    ap.add_argument("--cue-lag", type=int, default=1,
+                    help="the tasks' cue lag, as the policy was trained (0: the task's benchmark lag, as in "
+                         "benchmarks/paper_tables.py)")
     ap.add_argument("--num-inference-steps", type=int, nargs="+", default=None,
                     help="Euler steps at inference (default: the policy's own)")
     ap.add_argument("--n-action-steps", type=int, nargs="+", default=None,
@@ -126,6 +129,9 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     task_id = toy_env.resolve_task(args.task)
+    if args.cue_lag < 0:
+        ap.error(f"--cue-lag={args.cue_lag}; accepted: 0 (the task's benchmark lag) or a lag >= 1")
+    cue_lag = toy_env.check_cue_lag(args.cue_lag or toy_env.TASKS[task_id].benchmark_cue_lag)
     policy = ivm.IntentVLAPolicy.from_pretrained(args.policy)
     policy.eval()
     steps = args.num_inference_steps or [policy.config.num_inference_steps]
@@ -134,7 +140,7 @@ def main(argv=None) -> None:
     shown = None
     for k, r in itertools.product(steps, rs):
         policy.config.num_inference_steps, policy.config.n_action_steps = k, r
-        eps = [traced_episode(policy, task_id, s) for s in seeds]
+        eps = [traced_episode(policy, task_id, s, cue_lag) for s in seeds]
         failed = [e for e in eps if not e["success"]]
         modes = Counter(failure_mode(e) for e in failed)
         rel = [e for ep in eps for e in events(ep) if e["kind"] == "release"]

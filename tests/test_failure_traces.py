@@ -1,0 +1,23 @@
+"""Tests of benchmarks/failure_traces.py: the cue lag reaches the traced env; bad input is refused."""
+import pytest
+
+from benchmarks import failure_traces as ft
+
+
+def test_traced_episode_runs_the_task_at_the_given_cue_lag(monkeypatch):
+    seen = {}
+
+    def make_env(task_id, **kw):
+        seen.update(kw, task=task_id)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(ft.toy_env, "make_env", make_env)
+    with pytest.raises(RuntimeError, match="stop here"):
+        ft.traced_episode(None, "IntentVLAMini/InspectLabelAndPlace-v0", 0, cue_lag=6)
+    assert seen == {"task": "IntentVLAMini/InspectLabelAndPlace-v0", "cue_lag": 6}
+
+
+def test_a_negative_cue_lag_is_refused_with_what_is_accepted(capsys):
+    with pytest.raises(SystemExit):
+        ft.main(["runs/none/intent", "--cue-lag", "-1"])
+    assert "--cue-lag=-1; accepted: 0 (the task's benchmark lag) or a lag >= 1" in capsys.readouterr().err
