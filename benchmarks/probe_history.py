@@ -16,7 +16,8 @@ where it correlates with the intent the current frame predicts it without any hi
 script says so for such a task). Probes are linear and fitted on about 150 decisions, so a
 miss of the pixel probe means "not linearly in the raw pixels", not "not in the window".
 
-    python -m benchmarks.probe_history runs/paper_tables/seed10/multi_goal-lagbench-r4/intent
+    python -m benchmarks.probe_history runs/paper_tables/seed10/multi_goal-lagbench-r4/intent \
+        --json results/paper_tables/probe_history_multi_goal.json
 
 The argument is a run folder of ``train_toy.py`` (its ``run.json`` names the tasks, seed and
 cue lag; the policy is read from its ``intent/`` folder). This file only measures; nothing in
@@ -36,6 +37,7 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import intentvla_mini as ivm  # noqa: E402
 import train_toy  # noqa: E402
+from run_utils import write_json  # noqa: E402
 
 
 def decision_rows(demos) -> np.ndarray:
@@ -107,6 +109,7 @@ def main(argv=None) -> None:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", help="a train_toy.py run folder with run.json and an intent/ policy folder")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--json", default="", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
     policy_dir, run_json = os.path.join(args.run, "intent"), os.path.join(args.run, "run.json")
     for path in (policy_dir, run_json):
@@ -119,6 +122,9 @@ def main(argv=None) -> None:
     policy.model.eval()
     demos = train_toy.load_demos(cfg.task_ids(), cfg)
     results = [probe_task(policy, d) for d in demos.values()]
+    if args.json:
+        write_json(args.json, {"command": "python -m benchmarks.probe_history " + " ".join(
+            argv if argv is not None else sys.argv[1:]), "results": results})
     names = [k for k in results[0] if k.startswith(("current", "window,"))]
     print(f"Held-out accuracy of linear probes of the intent at the demos' decisions ({args.run}):\n")
     print("| task | decisions (test) | chance | " + " | ".join(names) + " |")

@@ -1,4 +1,8 @@
-"""Tests of benchmarks/probe_history.py: the decision rows it probes and the probe itself."""
+"""Tests of benchmarks/probe_history.py: the decision rows it probes, the probe itself, and the
+README's probe table against the committed results."""
+import json
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -24,3 +28,15 @@ def test_probe_is_right_on_separable_labels_and_near_chance_on_noise():
     separable[:, 0] += 10 * y  # one feature carries the label (classes 10 sd apart)
     assert ph.probe_accuracy(separable, y, train) > 0.95
     assert ph.probe_accuracy(x, y, train) == pytest.approx(1 / 3, abs=0.15)
+
+
+def test_readme_probe_table_is_the_committed_one():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    saved = json.load(open(os.path.join(root, "results", "paper_tables", "probe_history_multi_goal.json")))
+    readme = open(os.path.join(root, "README.md")).read()
+    keys = ("chance", "current frame, g_phi tokens", "window, pixels g_phi sees", "window, g_phi per-frame",
+            "window, U_t")
+    for r in saved["results"]:
+        line = f"  | {r['task'].split('/')[-1].removesuffix('-v0')} | " + " | ".join(f"{r[k]:.2f}" for k in keys) + " |"
+        assert line in readme, line
+    assert saved["command"] in readme.replace("\n  ", " ")
