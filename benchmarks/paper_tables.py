@@ -287,8 +287,14 @@ def mean_of(records, row: str, metric: str = "success_rate", tasks=None, **match
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def verdict(ok: bool | None, claim: str, numbers: str) -> str:
-    word = "not measured yet" if ok is None else ("reproduces" if ok else "does NOT reproduce")
+NOISE = "noise"  # a verdict: the claim's gaps lie inside the noise band, neither way
+
+
+def verdict(ok, claim: str, numbers: str) -> str:
+    """One line: reproduces (True), does NOT reproduce (False), within noise (NOISE), or not
+    measured yet (None)."""
+    word = {None: "not measured yet", True: "reproduces", False: "does NOT reproduce",
+            NOISE: "within noise, not resolved"}[ok]
     return f"- {claim}: **{word}** ({numbers})"
 
 
@@ -298,43 +304,62 @@ def noise(*means_and_ns) -> float:
     return 2 * math.sqrt(var)
 
 
+def check_relations(relations) -> tuple:
+    """The verdict of a claim made of relations (a, op, b), each side a (success rate, episodes)
+    pair: '>' holds when a exceeds b by more than the noise band, fails when b exceeds a by
+    more, and is within noise otherwise; '>=' fails only when b exceeds a by more than the band;
+    '~' holds when the gap is inside it. Returns (verdict, a note of each relation's band)."""
+    states, bands = [], []
+    for (a, na), op, (b, nb) in relations:
+        if not (math.isfinite(a) and math.isfinite(b)):
+            return None, ""
+        band = noise((a, na), (b, nb))
+        bands.append(band)
+        gap = a - b
+        if op == "~":
+            states.append(True if abs(gap) <= band else False)
+        elif op == ">=":
+            states.append(False if gap < -band else True)
+        else:
+            states.append(True if gap > band else (False if gap < -band else NOISE))
+    note = "noise band" + ("s" if len(bands) > 1 else "") + " " + ", ".join(f"±{b:.2f}" for b in bands)
+    if False in states:
+        return False, note
+    return (NOISE if NOISE in states else True), note
+
+
 def main_claims(records, table: Table) -> list[str]:
-    """The paper's claims on the main table, each checked on the records there are."""
+    """The paper's claims on the main table, each checked on the records there are, against
+    the binomial noise of the episodes behind each mean (``check_relations``)."""
     recs = [r for r in select(records, cue_lag=table.cue_lags[0], replan=table.replans[0]) if r["group"] in table.groups]
     lagged = [t for t, s in toy_env.TASKS.items() if s.benchmark_cue_lag > 4]
     transient = [t for t, s in toy_env.TASKS.items() if s.family == "multi_goal"]
 
-    def m(row, tasks=None):
-        return mean_of(recs, row, tasks=tasks)
+    def m(row, tasks=None):  # (mean success, episodes behind it)
+        sel = [r for r in select(recs, row=row) if tasks is None or r["task"] in tasks]
+        return mean_of(recs, row, tasks=tasks), sum(r["n_episodes"] for r in sel)
 
-    def known(*xs):
-        return all(math.isfinite(x) for x in xs)
+    def line(claim, relations, numbers):
+        ok, bands = check_relations(relations)
+        return verdict(ok, claim, numbers + (f", {bands}" if ok is not None else ""))
 
-    out = []
-    def episodes(row, tasks):
-        return sum(r["n_episodes"] for r in select(recs, row=row) if r["task"] in tasks)
-
-    f, l4 = m("frame", lagged), m("raw_last4", lagged)
-    band = noise((f, episodes("frame", lagged)), (l4, episodes("raw_last4", lagged)))
-    out.append(verdict(abs(f - l4) <= band if known(f, l4) else None,
-                       "frame-only and last-4 within noise where the cue lag exceeds 4",
-                       f"{f:.2f} vs {l4:.2f}, noise band ±{band:.2f}"))
-    u = m("raw_uniform", lagged)
-    out.append(verdict(u > l4 if known(u, l4) else None, "4-of-16 above last-4 on the lagged tasks",
-                       f"{u:.2f} vs {l4:.2f}"))
+    f, l4, u = m("frame", lagged), m("raw_last4", lagged), m("raw_uniform", lagged)
     i, ut = m("intent", transient), m("raw_uniform", transient)
-    out.append(verdict(i > ut if known(i, ut) else None, "IntentVLA-mini above 4-of-16 on the transient-cue tasks",
-                       f"{i:.2f} vs {ut:.2f}"))
     means = {row: m(row) for row in table.rows}
     o = means.pop("oracle")
-    best = max(means, key=lambda k: means[k] if math.isfinite(means[k]) else -1)
-    out.append(verdict(o >= means[best] if known(o, means[best]) else None, "oracle at or above every other row",
-                       f"oracle {o:.2f}, best other {ROWS[best].label} {means[best]:.2f}"))
-    mem, i_all = means.get("memory", float("nan")), means.get("intent", float("nan"))
-    out.append(verdict(i_all > mem > means["frame"] if known(mem, i_all, means["frame"]) else None,
-                       "frame-only < MemoryVLA-style bank < IntentVLA-mini",
-                       f"{means['frame']:.2f} < {mem:.2f} < {i_all:.2f}"))
-    return out
+    best = max(means, key=lambda k: means[k][0] if math.isfinite(means[k][0]) else -1)
+    nan = (float("nan"), 0)
+    mem, i_all, fr = means.get("memory", nan), means.get("intent", nan), means.get("frame", nan)
+    return [
+        line("frame-only and last-4 within noise where the cue lag exceeds 4", [(f, "~", l4)],
+             f"{f[0]:.2f} vs {l4[0]:.2f}"),
+        line("4-of-16 above last-4 on the lagged tasks", [(u, ">", l4)], f"{u[0]:.2f} vs {l4[0]:.2f}"),
+        line("IntentVLA-mini above 4-of-16 on the transient-cue tasks", [(i, ">", ut)], f"{i[0]:.2f} vs {ut[0]:.2f}"),
+        line("oracle at or above every other row", [(o, ">=", means[best])],
+             f"oracle {o[0]:.2f}, best other {ROWS[best].label} {means[best][0]:.2f}"),
+        line("frame-only < MemoryVLA-style bank < IntentVLA-mini", [(mem, ">", fr), (i_all, ">", mem)],
+             f"{fr[0]:.2f} < {mem[0]:.2f} < {i_all[0]:.2f}"),
+    ]
 
 
 def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
@@ -379,20 +404,24 @@ def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
 
 
 def family_claim(recs, table: Table, name: str) -> str:
+    """The paper's claim on an ablation table, against the binomial noise (``check_relations``)."""
     rows, lag = list(table.rows), table.cue_lags[0]
     # compared on the tasks every row has run, so that a partly run row is not set against another mean
     common = set.intersection(*[{r["task"] for r in select(recs, row=row, cue_lag=lag)} for row in rows])
-    means = {row: mean_of(recs, row, tasks=common, cue_lag=lag) for row in rows}
-    text = ", ".join(f"{ROWS[r].label} {means[r]:.2f}" for r in rows) + f"; mean over the {len(common)} tasks all rows ran"
-    claims = {"window": ("K = 16 best on average", lambda m: m["intent"] >= max(m["intent_k8"], m["intent_k24"])),
-              "encoder": ("vggt_mini above the cnn encoder", lambda m: m["intent"] > m["intent_cnn"]),
+    m = {row: (mean_of(recs, row, tasks=common, cue_lag=lag),
+               sum(r["n_episodes"] for r in select(recs, row=row, cue_lag=lag) if r["task"] in common)) for row in rows}
+    claims = {"window": ("K = 16 best on average", lambda: [(m["intent"], ">", m["intent_k8"]),
+                                                            (m["intent"], ">", m["intent_k24"])]),
+              "encoder": ("vggt_mini above the cnn encoder", lambda: [(m["intent"], ">", m["intent_cnn"])]),
               "components": ("frame-only ~ current-frame-only < fusion only < full",
-                             lambda m: m["intent_current"] < m["intent_no_token"] < m["intent"]),
+                             lambda: [(m["frame"], "~", m["intent_current"]), (m["intent_no_token"], ">", m["intent_current"]),
+                                      (m["intent"], ">", m["intent_no_token"])]),
               "lag1": ("every history row above frame-only (one past frame suffices)",
-                       lambda m: all(m[r] > m["frame"] for r in m if r not in ("frame",)))}
-    claim, test = claims[name]
-    ok = None if not all(math.isfinite(v) for v in means.values()) else bool(test(means))
-    return verdict(ok, claim, text)
+                       lambda: [(m[r], ">", m["frame"]) for r in rows if r != "frame"])}
+    claim, relations = claims[name]
+    ok, bands = check_relations(relations())
+    text = ", ".join(f"{ROWS[r].label} {m[r][0]:.2f}" for r in rows) + f"; mean over the {len(common)} tasks all rows ran"
+    return verdict(ok, claim, text + (f"; {bands}" if ok is not None else ""))
 
 
 def render_cost_rows() -> list[str]:

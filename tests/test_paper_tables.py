@@ -88,6 +88,20 @@ def test_claims_say_reproduces_or_not_with_the_numbers():
     assert "not measured yet" in pt.main_claims([], pt.TABLES["main"])[0]
 
 
+def test_claims_weigh_each_gap_against_two_binomial_standard_errors():
+    # 0.5 and 0.4 on 100 episodes each: band = 2 sqrt(0.25/100 + 0.24/100) = 0.14 > 0.1
+    assert pt.noise((0.5, 100), (0.4, 100)) == pytest.approx(0.14)
+    assert pt.check_relations([((0.5, 100), ">", (0.4, 100))])[0] == pt.NOISE
+    assert pt.check_relations([((0.5, 400), ">", (0.4, 400))]) == (True, "noise band ±0.07")
+    assert pt.check_relations([((0.4, 400), ">", (0.5, 400))])[0] is False
+    assert pt.check_relations([((0.4, 400), ">=", (0.45, 400))])[0] is True  # "at or above": a tie holds
+    assert pt.check_relations([((0.4, 400), "~", (0.5, 400))])[0] is False
+    chain = [((0.5, 400), ">", (0.2, 400)), ((0.55, 400), ">", (0.5, 400))]  # second gap within noise
+    assert pt.check_relations(chain) == (pt.NOISE, "noise bands ±0.06, ±0.07")  # 2 sqrt(0.41/400) = 0.064
+    assert pt.check_relations([((float("nan"), 0), ">", (0.5, 400))])[0] is None
+    assert "**within noise, not resolved**" in pt.verdict(pt.NOISE, "c", "n")
+
+
 # ----------------------------------------------------------------------------- the switches
 def test_fusion_only_row_has_no_evidence_token():
     full, data, _ = build("intent")
