@@ -247,9 +247,11 @@ def complete_seeds(records, table: Table) -> list[int]:
 
 
 def table_records(records, table: Table) -> tuple[list[dict], list[str]]:
-    """The records a table shows: its rows on its complete seeds; while no seed is complete, every
-    finished job of its rows, with a line saying so."""
-    recs = [r for r in records if r["row"] in table.rows]
+    """The records a table shows: its jobs' (rows, groups, cue lags, replan intervals) on its
+    complete seeds; while no seed is complete, every finished job of the table, with a line
+    saying so."""
+    recs = [r for r in records if r["row"] in table.rows and r["group"] in table.groups
+            and r["cue_lag"] in table.cue_lags and r["replan"] in table.replans]
     seeds = complete_seeds(recs, table)
     if seeds:
         return [r for r in recs if r["seed"] in seeds], []
@@ -449,10 +451,12 @@ def render_replan(recs, table: Table) -> list[str]:
              "| row | " + " | ".join(f"r = {r}" for r in table.replans) + " |", "|" + " --- |" * (len(table.replans) + 1)]
     for row in table.rows:
         cells = []
+        tasks = group_tasks(table.groups[0])
         for r in table.replans:
             sel = select(recs, row=row, replan=r, group=table.groups[0], cue_lag=table.cue_lags[0])
-            cells.append(f"{cell([x['p_switch_rollout'] for x in sel])} / {cell([x['p_switch_model'] for x in sel])}"
-                         f" (success {cell([x['success_rate'] for x in sel])})" if sel else "-")
+            roll, model, success = (cell(per_seed(sel, k, tasks)) for k in ("p_switch_rollout", "p_switch_model",
+                                                                              "success_rate"))
+            cells.append(f"{roll} / {model} (success {success})" if sel else "-")
         lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
     return lines + ["", "Figure: `p_switch_vs_r.png`."]
 

@@ -58,7 +58,9 @@ def test_a_table_averages_only_the_seeds_on_which_every_row_finished():
             for seed in (10, 11)]
     extra = [record("intent", OUT_AND_BACK, 12, 0.9), record("intent", COOK, 12, 0.9)]  # frame not run on 12
     assert pt.complete_seeds(both + extra, table) == [10, 11]
-    recs, partly = pt.table_records(both + extra + [record("oracle", COOK, 10, 1.0)], table)
+    other_jobs = [record("oracle", COOK, 10, 1.0), record("frame", COOK, 10, 1.0, replan=1),  # other row, other r,
+                  record("frame", COOK, 10, 1.0, group="CookAndReturn")]  # the same task in another table's group
+    recs, partly = pt.table_records(both + extra + other_jobs, table)
     assert sorted({(r["row"], r["seed"]) for r in recs}) == [(row, s) for row in ("frame", "intent") for s in (10, 11)]
     assert partly == []
     recs, partly = pt.table_records(extra, table)  # no seed complete: what there is, said so
