@@ -129,9 +129,9 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     task_id = toy_env.resolve_task(args.task)
-    if args.cue_lag < 0:
-        ap.error(f"--cue-lag={args.cue_lag}; accepted: 0 (the task's benchmark lag) or a lag >= 1")
-    cue_lag = toy_env.check_cue_lag(args.cue_lag or toy_env.TASKS[task_id].benchmark_cue_lag)
+    if not 0 <= args.cue_lag <= 100:
+        ap.error(f"--cue-lag={args.cue_lag}; accepted: 0 (the task's benchmark lag) or an int in [1, 100]")
+    cue_lag = args.cue_lag or toy_env.TASKS[task_id].benchmark_cue_lag
     policy = ivm.IntentVLAPolicy.from_pretrained(args.policy)
     policy.eval()
     steps = args.num_inference_steps or [policy.config.num_inference_steps]

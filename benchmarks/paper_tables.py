@@ -224,12 +224,16 @@ def group_tasks(group: str) -> list[str]:
 
 
 def per_seed(records, metric: str, tasks: list[str], **match) -> list[float]:
-    """The metric averaged over ``tasks`` for each seed that has all of them."""
+    """The metric averaged over ``tasks`` for each seed that has all of them (tasks where the
+    metric is undefined, NaN or JSON's null, e.g. P_switch without decision pairs, are left
+    out of that seed's average)."""
     out = []
     for seed in sorted({r["seed"] for r in select(records, **match)}):
         vals = [select(records, seed=seed, task=t, **match) for t in tasks]
         if all(vals):
-            out.append(float(np.mean([v[0][metric] for v in vals])))
+            finite = [v[0][metric] for v in vals if v[0].get(metric) is not None and math.isfinite(v[0][metric])]
+            if finite:
+                out.append(float(np.mean(finite)))
     return out
 
 
@@ -240,21 +244,27 @@ def short(task_id: str) -> str:
 def complete_seeds(records, table: Table) -> list[int]:
     """The seeds on which every job of ``table`` has finished (a record for each of its tasks):
     a table averages these only, so that no row's mean is over other seeds than another's."""
-    have = {(r["row"], r["task"], r["cue_lag"], r["replan"], r["seed"]) for r in records}
-    need = [(row, task, lag, r) for row in table.rows for g in table.groups for task in group_tasks(g)
+    have = {(r["row"], r["group"], r["task"], r["cue_lag"], r["replan"], r["seed"]) for r in records}
+    need = [(row, g, task, lag, r) for row in table.rows for g in table.groups for task in group_tasks(g)
             for lag in table.cue_lags for r in table.replans]
     return [s for s in sorted({r["seed"] for r in records}) if all((*k, s) in have for k in need)]
 
 
 def table_records(records, table: Table) -> tuple[list[dict], list[str]]:
     """The records a table shows: its jobs' (rows, groups, cue lags, replan intervals) on its
-    complete seeds; while no seed is complete, every finished job of the table, with a line
-    saying so."""
+    complete seeds. Where some rows have no finished job at all (e.g. left out with --rows),
+    the others on the seeds complete over them, with a line naming the missing rows; where no
+    seed is complete even so, every finished job of the table, with a line saying so."""
     recs = [r for r in records if r["row"] in table.rows and r["group"] in table.groups
             and r["cue_lag"] in table.cue_lags and r["replan"] in table.replans]
     seeds = complete_seeds(recs, table)
     if seeds:
         return [r for r in recs if r["seed"] in seeds], []
+    ran = tuple(row for row in table.rows if any(r["row"] == row for r in recs))
+    seeds = complete_seeds(recs, dataclasses.replace(table, rows=ran)) if ran else []
+    if seeds:
+        missing = ", ".join(ROWS[row].label for row in table.rows if row not in ran)
+        return [r for r in recs if r["seed"] in seeds], [f"Partly run: no job of {missing} has finished yet.", ""]
     return recs, ["Partly run: no seed has every job of this table yet; cells are over the jobs finished so far.", ""]
 
 
@@ -290,6 +300,7 @@ def mean_of(records, row: str, metric: str = "success_rate", tasks=None, **match
 
 
 NOISE = "noise"  # a verdict: the claim's gaps lie inside the noise band, neither way
+TIE_BAND = 0.10  # the widest band inside which two rows count as equal ('~')
 
 
 def verdict(ok, claim: str, numbers: str) -> str:
@@ -300,26 +311,41 @@ def verdict(ok, claim: str, numbers: str) -> str:
     return f"- {claim}: **{word}** ({numbers})"
 
 
-def noise(*means_and_ns) -> float:
-    """Two binomial standard errors of a difference of success rates (the 'within noise' band)."""
-    var = sum(p * (1 - p) / max(n, 1) for p, n in means_and_ns if math.isfinite(p))
+def noise(*sides) -> float:
+    """Two standard errors of a difference of success rates (the 'within noise' band). A side
+    is (rate, episodes) or (rate, episodes, per-seed rates): its variance is the binomial
+    p (1 - p) / n, or, where two or more seeds ran, the larger of that and the seed-to-seed
+    variance of the mean, sd^2 / seeds (separately trained policies differ more than 50
+    episodes of one policy do)."""
+    var = 0.0
+    for p, n, *seeds in sides:
+        if not math.isfinite(p):
+            continue
+        v = p * (1 - p) / max(n, 1)
+        per_seed_rates = seeds[0] if seeds else []
+        if len(per_seed_rates) > 1:
+            v = max(v, float(np.var(per_seed_rates, ddof=1)) / len(per_seed_rates))
+        var += v
     return 2 * math.sqrt(var)
 
 
 def check_relations(relations) -> tuple:
-    """The verdict of a claim made of relations (a, op, b), each side a (success rate, episodes)
-    pair: '>' holds when a exceeds b by more than the noise band, fails when b exceeds a by
-    more, and is within noise otherwise; '>=' fails only when b exceeds a by more than the band;
-    '~' holds when the gap is inside it. Returns (verdict, a note of each relation's band)."""
+    """The verdict of a claim made of relations (a, op, b), each side a ``noise`` side (success
+    rate, episodes[, per-seed rates]): '>' holds when a exceeds b by more than the noise band,
+    fails when b exceeds a by more, and is within noise otherwise; '>=' fails only when b
+    exceeds a by more than the band; '~' fails when the gap is outside the band and holds
+    inside it only if the band is narrow (at most TIE_BAND: a wide band would let any two
+    rows "tie"), else is within noise. Returns (verdict, a note of each relation's band)."""
     states, bands = [], []
-    for (a, na), op, (b, nb) in relations:
+    for side_a, op, side_b in relations:
+        a, b = side_a[0], side_b[0]
         if not (math.isfinite(a) and math.isfinite(b)):
             return None, ""
-        band = noise((a, na), (b, nb))
+        band = noise(side_a, side_b)
         bands.append(band)
         gap = a - b
         if op == "~":
-            states.append(True if abs(gap) <= band else False)
+            states.append(False if abs(gap) > band else (True if band <= TIE_BAND else NOISE))
         elif op == ">=":
             states.append(False if gap < -band else True)
         else:
@@ -337,9 +363,12 @@ def main_claims(records, table: Table) -> list[str]:
     lagged = [t for t, s in toy_env.TASKS.items() if s.benchmark_cue_lag > 4]
     transient = [t for t, s in toy_env.TASKS.items() if s.family == "multi_goal"]
 
-    def m(row, tasks=None):  # (mean success, episodes behind it)
-        sel = [r for r in select(recs, row=row) if tasks is None or r["task"] in tasks]
-        return mean_of(recs, row, tasks=tasks), sum(r["n_episodes"] for r in sel)
+    def m(row, tasks=None):  # (mean success, episodes behind it, per-seed means)
+        tasks = list(toy_env.TASKS) if tasks is None else tasks
+        sel = [r for r in select(recs, row=row) if r["task"] in tasks]
+        present = sorted({r["task"] for r in sel}, key=tasks.index)
+        return (mean_of(recs, row, tasks=tasks), sum(r["n_episodes"] for r in sel),
+                per_seed(sel, "success_rate", present))
 
     def line(claim, relations, numbers):
         ok, bands = check_relations(relations)
@@ -350,7 +379,7 @@ def main_claims(records, table: Table) -> list[str]:
     means = {row: m(row) for row in table.rows}
     o = means.pop("oracle")
     best = max(means, key=lambda k: means[k][0] if math.isfinite(means[k][0]) else -1)
-    nan = (float("nan"), 0)
+    nan = (float("nan"), 0, [])
     mem, i_all, fr = means.get("memory", nan), means.get("intent", nan), means.get("frame", nan)
     return [
         line("frame-only and last-4 within noise where the cue lag exceeds 4", [(f, "~", l4)],
@@ -411,14 +440,15 @@ def family_claim(recs, table: Table, name: str) -> str:
     # compared on the tasks every row has run, so that a partly run row is not set against another mean
     common = set.intersection(*[{r["task"] for r in select(recs, row=row, cue_lag=lag)} for row in rows])
     m = {row: (mean_of(recs, row, tasks=common, cue_lag=lag),
-               sum(r["n_episodes"] for r in select(recs, row=row, cue_lag=lag) if r["task"] in common)) for row in rows}
+               sum(r["n_episodes"] for r in select(recs, row=row, cue_lag=lag) if r["task"] in common),
+               per_seed(select(recs, row=row, cue_lag=lag), "success_rate", sorted(common))) for row in rows}
     claims = {"window": ("K = 16 best on average", lambda: [(m["intent"], ">", m["intent_k8"]),
                                                             (m["intent"], ">", m["intent_k24"])]),
               "encoder": ("vggt_mini above the cnn encoder", lambda: [(m["intent"], ">", m["intent_cnn"])]),
               "components": ("frame-only ~ current-frame-only < fusion only < full",
                              lambda: [(m["frame"], "~", m["intent_current"]), (m["intent_no_token"], ">", m["intent_current"]),
                                       (m["intent"], ">", m["intent_no_token"])]),
-              "lag1": ("every history row above frame-only (one past frame suffices)",
+              "lag1": ("every history row and the oracle above frame-only (one past frame suffices)",
                        lambda: [(m[r], ">", m["frame"]) for r in rows if r != "frame"])}
     claim, relations = claims[name]
     ok, bands = check_relations(relations())
@@ -611,10 +641,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="tables to run and render (icc and p_switch read the main table's jobs)")
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS,
                     help="run only the jobs on these families (e.g. one process per family group on a "
-                         "machine with spare cores; render from all records afterwards with no --groups)")
+                         "machine with spare cores, each with its own --out; then --render with no --groups)")
     ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
                     help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows, or split a "
-                         "one-task table such as lag_sweep over processes)")
+                         "one-task table such as lag_sweep over processes: give each process its own --out, "
+                         "then --render)")
     ap.add_argument("--steps", type=int, default=1000, help="optimiser steps of every policy (the same for all rows)")
     ap.add_argument("--episodes", type=int, default=50, help="closed-loop evaluation episodes per task")
     ap.add_argument("--threads", type=int, default=0,

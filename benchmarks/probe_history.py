@@ -1,6 +1,6 @@
 """What a trained policy's frozen history encoder keeps of the cue: linear probes of the intent.
 
-At each decision of the expert demos (the last step of an episode's last ambiguity window,
+At each decision of expert demos (the last step of an episode's last ambiguity window,
 where the frame alone cannot tell the intents apart), a linear classifier is fitted to predict the episode's
 intent from one input at a time, on three quarters of the episodes, and scored on the rest:
 
@@ -20,8 +20,9 @@ miss of the pixel probe means "not linearly in the raw pixels", not "not in the 
         --json results/paper_tables/probe_history_multi_goal.json
 
 The argument is a run folder of ``train_toy.py`` (its ``run.json`` names the tasks, seed and
-cue lag; the policy is read from its ``intent/`` folder). This file only measures; nothing in
-it trains a policy.
+cue lag; the policy is read from its ``intent/`` folder). The probes are fitted and scored on
+fresh expert demos made as the run's were, from seed + PROBE_SEED_OFFSET (neither the policy
+nor its g_phi saw them). This file only measures; nothing in it trains a policy.
 """
 from __future__ import annotations
 
@@ -36,8 +37,12 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import intentvla_mini as ivm  # noqa: E402
+import toy_env  # noqa: E402
 import train_toy  # noqa: E402
 from run_utils import write_json  # noqa: E402
+
+
+PROBE_SEED_OFFSET = 500  # the probes' demos: seed + this (mod 1000, the seeds there are), not trained on
 
 
 def decision_rows(demos) -> np.ndarray:
@@ -120,8 +125,11 @@ def main(argv=None) -> None:
     cfg = train_toy.TrainConfig(**{k: v for k, v in settings.items() if k != "model"})
     policy = ivm.IntentVLAPolicy.from_pretrained(policy_dir)
     policy.model.eval()
-    demos = train_toy.load_demos(cfg.task_ids(), cfg)
-    results = [probe_task(policy, d) for d in demos.values()]
+    # Fresh expert episodes, as the run's demos were made but from another seed: the policy and
+    # its g_phi never saw them, so the probes measure the trained code, not its memory of them.
+    demos = [toy_env.collect_demos(t, cfg.n_demos, (cfg.seed + PROBE_SEED_OFFSET) % 1000, policy.config.image_size,
+                                   perturb=cfg.demo_perturb, cue_lag=cfg.task_cue_lag(t)) for t in cfg.task_ids()]
+    results = [probe_task(policy, d) for d in demos]
     if args.json:
         write_json(args.json, {"command": "python -m benchmarks.probe_history " + " ".join(
             argv if argv is not None else sys.argv[1:]), "results": results})
@@ -134,7 +142,7 @@ def main(argv=None) -> None:
               + " | ".join(f"{r[n]:.2f}" for n in names) + " |")
     print(f"\nwindow: {results[0]['window_frames']} frames; pixels at {results[0]['pixels_side']} px")
     for r in results:  # the control must sit at chance for the window probes to isolate the history
-        if r["current frame, g_phi tokens"] > r["chance"] + 0.1:
+        if r["current frame, g_phi tokens"] > r["chance"] + 2 * np.sqrt(r["chance"] * (1 - r["chance"]) / r["n_test"]):
             print(f"note: on {r['task']} the current frame alone predicts the intent above chance (the layout "
                   "differs between episodes and correlates with it), so these probes do not isolate what "
                   "the history adds there")

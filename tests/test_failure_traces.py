@@ -17,7 +17,8 @@ def test_traced_episode_runs_the_task_at_the_given_cue_lag(monkeypatch):
     assert seen == {"task": "IntentVLAMini/InspectLabelAndPlace-v0", "cue_lag": 6}
 
 
-def test_a_negative_cue_lag_is_refused_with_what_is_accepted(capsys):
+@pytest.mark.parametrize("lag", ["-1", "101"])
+def test_a_cue_lag_out_of_range_is_refused_with_what_is_accepted(capsys, lag):
     with pytest.raises(SystemExit):
-        ft.main(["runs/none/intent", "--cue-lag", "-1"])
-    assert "--cue-lag=-1; accepted: 0 (the task's benchmark lag) or a lag >= 1" in capsys.readouterr().err
+        ft.main(["runs/none/intent", "--cue-lag", lag])
+    assert f"--cue-lag={lag}; accepted: 0 (the task's benchmark lag) or an int in [1, 100]" in capsys.readouterr().err
