@@ -104,6 +104,39 @@ def test_claims_weigh_each_gap_against_two_binomial_standard_errors():
     assert "**within noise, not resolved**" in pt.verdict(pt.NOISE, "c", "n")
 
 
+def test_noise_band_widens_with_the_spread_between_seeds():
+    binomial = pt.noise((0.5, 400), (0.5, 400))  # 2 sqrt(2 * 0.25 / 400) = 0.0707
+    assert binomial == pytest.approx(0.0707, abs=1e-4)
+    # per-seed means 0.3 and 0.7: var of the mean = 0.08 / 2 = 0.04 > 0.25 / 400
+    assert pt.noise((0.5, 400, [0.3, 0.7]), (0.5, 400)) == pytest.approx(2 * math.sqrt(0.04 + 0.25 / 400))
+    assert pt.noise((0.5, 400, [0.5]), (0.5, 400)) == pytest.approx(binomial)  # one seed: binomial only
+
+
+def test_a_tie_in_a_wide_band_is_not_evidence():
+    assert pt.check_relations([((0.5, 400), "~", (0.52, 400))])[0] is True  # band 0.07
+    assert pt.check_relations([((0.5, 50), "~", (0.52, 50))])[0] == pt.NOISE  # band 0.20
+
+
+def test_component_claim_names_the_failing_relation_by_its_numbers():
+    table = pt.TABLES["components"]
+    means = {"frame": 0.2, "intent_current": 0.2, "intent_no_token": 0.5, "intent": 0.52}
+    records = [record(row, task, 10, v, group=pt.toy_env.TASKS[task].family)
+               for row, v in means.items() for task in pt.toy_env.TASKS]
+    line = pt.family_claim(records, table, "components")
+    assert "**within noise, not resolved**" in line  # full vs fusion-only: 0.02 < band
+    records = [r if r["row"] != "intent_current" else {**r, "success_rate": 0.4} for r in records]
+    assert "**does NOT reproduce**" in pt.family_claim(records, table, "components")  # frame vs current: 0.2 apart
+
+
+def test_rows_left_out_do_not_mix_seeds_in_the_rows_that_ran():
+    table = pt.Table("t", ("frame", "intent", "oracle"), groups=("back_and_forth",))
+    recs = [record(row, task, seed, 0.5) for row in ("frame", "intent") for task in (OUT_AND_BACK, COOK)
+            for seed in (10, 11)] + [record("intent", COOK, 12, 0.9)]  # seed 12 partial; oracle never ran
+    kept, partly = pt.table_records(recs, table)
+    assert {r["seed"] for r in kept} == {10, 11}
+    assert partly[0] == "Partly run: no job of oracle intent (a ceiling) has finished yet."
+
+
 # ----------------------------------------------------------------------------- the switches
 def test_fusion_only_row_has_no_evidence_token():
     full, data, _ = build("intent")
@@ -205,9 +238,17 @@ def test_committed_tables_render_from_the_committed_records():
     text = open(os.path.join(RESULTS, "tables.md")).read()
     records = committed_records()
     assert {r["seed"] for r in records}.isdisjoint(range(10)), "the suite runs on seeds nobody tuned on"
-    for name in ("main", "window"):
-        for line in pt.render_grid(records, pt.TABLES[name])[2:]:
-            assert line in text, line
+    for name, table in pt.TABLES.items():
+        recs = pt.table_records(records, table)[0]
+        if name == "lag_sweep":
+            lines = pt.render_lag_sweep(recs, table)
+        elif name == "replan":
+            lines = pt.render_replan(recs, table)
+        else:
+            claims = pt.main_claims(recs, table) if name == "main" else [pt.family_claim(recs, table, name)]
+            lines = pt.render_grid(recs, table)[2:] + claims
+        for line in lines:
+            assert line in text, (name, line)
 
 
 def test_readme_paper_tables_are_the_committed_ones():
