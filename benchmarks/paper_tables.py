@@ -8,9 +8,12 @@ Every table is a grid of *jobs*; a job is one ``train_toy.run`` of one row (a va
 model settings) on one group of tasks (a family, or one task), at one cue lag and replan
 interval r, for one seed. Jobs shared by tables run once (IntentVLA-mini K = 16 on the
 families at their benchmark lags is a row of the main, window, encoder and component tables).
-Each job has its own run folder under ``<out>/runs/``; a finished one is read back, an
-unfinished one is resumed, so the command continues where it stopped. After each job every
-table is rendered again from all the records there are:
+Each job has its own run folder under ``--runs`` (runs/paper_tables); a finished one is read
+back, an unfinished one is resumed, so the command continues where it stopped; ``--groups``
+and ``--rows`` split the jobs over processes (each with its own ``--out``; then ``--render``).
+After each job every table is rendered again from all the records there are: a table averages
+the seeds on which all its jobs finished, and each claim line weighs the gaps it rests on
+against two standard errors (binomial, or the spread between seeds where that is larger):
 
     <out>/records.json   one record per seed, row, task (train_toy's record, config left out)
     <out>/tables.md      the tables: mean +- sd over seeds per task, per family and overall,
