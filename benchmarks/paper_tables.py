@@ -332,6 +332,14 @@ def noise(*sides) -> float:
     return 2 * math.sqrt(var)
 
 
+def claim_side(recs, row: str, tasks, **match) -> tuple:
+    """A side of a claim (``noise``): the row's mean success over ``tasks``, the episodes behind
+    it, and its per-seed means over the tasks it ran."""
+    sel = [r for r in select(recs, row=row, **match) if r["task"] in tasks]
+    present = [t for t in tasks if any(r["task"] == t for r in sel)]
+    return mean_of(sel, row), sum(r["n_episodes"] for r in sel), per_seed(sel, "success_rate", present)
+
+
 def check_relations(relations) -> tuple:
     """The verdict of a claim made of relations (a, op, b), each side a ``noise`` side (success
     rate, episodes[, per-seed rates]): '>' holds when a exceeds b by more than the noise band,
@@ -361,17 +369,13 @@ def check_relations(relations) -> tuple:
 
 def main_claims(records, table: Table) -> list[str]:
     """The paper's claims on the main table, each checked on the records there are, against
-    the binomial noise of the episodes behind each mean (``check_relations``)."""
+    the noise behind each mean (``check_relations``)."""
     recs = [r for r in select(records, cue_lag=table.cue_lags[0], replan=table.replans[0]) if r["group"] in table.groups]
     lagged = [t for t, s in toy_env.TASKS.items() if s.benchmark_cue_lag > 4]
     transient = [t for t, s in toy_env.TASKS.items() if s.family == "multi_goal"]
 
-    def m(row, tasks=None):  # (mean success, episodes behind it, per-seed means)
-        tasks = list(toy_env.TASKS) if tasks is None else tasks
-        sel = [r for r in select(recs, row=row) if r["task"] in tasks]
-        present = sorted({r["task"] for r in sel}, key=tasks.index)
-        return (mean_of(recs, row, tasks=tasks), sum(r["n_episodes"] for r in sel),
-                per_seed(sel, "success_rate", present))
+    def m(row, tasks=None):
+        return claim_side(recs, row, list(toy_env.TASKS) if tasks is None else tasks)
 
     def line(claim, relations, numbers):
         ok, bands = check_relations(relations)
@@ -442,9 +446,7 @@ def family_claim(recs, table: Table, name: str) -> str:
     rows, lag = list(table.rows), table.cue_lags[0]
     # compared on the tasks every row has run, so that a partly run row is not set against another mean
     common = set.intersection(*[{r["task"] for r in select(recs, row=row, cue_lag=lag)} for row in rows])
-    m = {row: (mean_of(recs, row, tasks=common, cue_lag=lag),
-               sum(r["n_episodes"] for r in select(recs, row=row, cue_lag=lag) if r["task"] in common),
-               per_seed(select(recs, row=row, cue_lag=lag), "success_rate", sorted(common))) for row in rows}
+    m = {row: claim_side(recs, row, sorted(common), cue_lag=lag) for row in rows}
     claims = {"window": ("K = 16 best on average", lambda: [(m["intent"], ">", m["intent_k8"]),
                                                             (m["intent"], ">", m["intent_k24"])]),
               "encoder": ("vggt_mini above the cnn encoder", lambda: [(m["intent"], ">", m["intent_cnn"])]),
