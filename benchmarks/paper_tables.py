@@ -10,8 +10,9 @@ interval r, for one seed. Jobs shared by tables run once (IntentVLA-mini K = 16 
 families at their benchmark lags is a row of the main, window, encoder and component tables).
 Each job has its own run folder under ``--runs`` (runs/paper_tables); a finished one is read
 back, an unfinished one is resumed, so the command continues where it stopped; ``--groups``
-and ``--rows`` split the jobs over processes (each with its own ``--out``; then ``--render``).
-After each job every table is rendered again from all the records there are: a table averages
+and ``--rows`` split the jobs over processes, which may share one ``--out`` if they name the
+same ``--tables``. After each job every table is rendered again from every finished job of
+those tables, whichever process ran it (its wall time is kept in its run folder): a table averages
 the seeds on which all its jobs finished, and each claim line weighs the gaps it rests on
 against two standard errors (binomial, or the spread between seeds where that is larger):
 
@@ -44,7 +45,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import toy_env  # noqa: E402
 import train_toy  # noqa: E402
-from run_utils import read_json, write_json  # noqa: E402
+from run_utils import atomic_write, read_json, write_json  # noqa: E402
 
 # Seeds 0-4 served to develop the default job and its recipe, 5-9 to report its README table:
 # the suite runs on seeds nobody tuned anything on.
@@ -163,28 +164,44 @@ def job_config(job: Job, args) -> train_toy.TrainConfig:
     return cfg
 
 
-def run_job(job: Job, args) -> tuple[list[dict], bool]:
-    """The records of one job, and whether it ran now: read back if its folder holds this
-    job's finished run, else trained (resumed from its checkpoints if it stopped part-way) and
-    evaluated."""
+JOB_SECONDS_FILE = "job_seconds.json"  # in a job's run folder: the wall time it took when it ran
+
+
+def run_job(job: Job, args) -> bool:
+    """Train and evaluate one job unless its folder already holds this job's finished run
+    (resumed from its checkpoints if it stopped part-way); whether it ran now. Its wall time
+    goes into its run folder, so whichever process renders the tables finds it."""
+    cfg = job_config(job, args)
+    if os.path.exists(os.path.join(cfg.out, train_toy.RESULTS_FILE)) and not train_toy.run_folder_mismatch(cfg):
+        return False
+    partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
+    t0 = time.time()
+    train_toy.run(dataclasses.replace(cfg, resume=partial))
+    write_json(os.path.join(cfg.out, JOB_SECONDS_FILE), {"seconds": time.time() - t0})
+    return True
+
+
+def job_records(job: Job, args) -> list[dict]:
+    """The records of one finished job (train_toy's, without the config, plus the job's row,
+    group, cue lag, r and training steps/s); [] while it has not finished with this code."""
     cfg = job_config(job, args)
     results = os.path.join(cfg.out, train_toy.RESULTS_FILE)
-    read_back = os.path.exists(results) and not train_toy.run_folder_mismatch(cfg)
-    if read_back:
-        records = read_json(results)
-    elif args.render:
-        return [], False
-    else:
-        partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
-        cfg = dataclasses.replace(cfg, resume=partial)
-        records = train_toy.run(cfg)
+    if not os.path.exists(results) or train_toy.run_folder_mismatch(cfg):
+        return []
     out = []
-    for r in records:
+    for r in read_json(results):
         rec = {k: v for k, v in r.items() if k != "config"}
         rec.update(row=job.row, group=job.group, cue_lag=job.cue_lag, task_cue_lag=r.get("cue_lag"), replan=job.replan,
                    train_steps_per_s=_steps_per_s(r))
         out.append(rec)
-    return out, not read_back
+    return out
+
+
+def job_seconds(job: Job, args, stored: dict):
+    """A finished job's wall time: from its run folder, else from ``stored`` (the results
+    folder's job_seconds.json, where jobs that ran before their folders kept it have theirs)."""
+    path = os.path.join(job.folder(args.runs), JOB_SECONDS_FILE)
+    return read_json(path)["seconds"] if os.path.exists(path) else stored.get(job.folder(""))
 
 
 def _steps_per_s(record: dict) -> float:
@@ -404,8 +421,8 @@ def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
     """All tables as one markdown text."""
     wall = sum(v for v in args.job_seconds.values() if v is not None and math.isfinite(v)) / 60
     out = ["# The paper's tables at toy scale", "",
-           f"{'Rendered' if args.render else 'Made'} by `{args.command}`"
-           f"{f' from the finished jobs under {args.runs}' if args.render else ''}; {seeds_note(records)}; {args.steps} steps per policy, "
+           f"Rendered by `{args.command}` from the finished jobs under {args.runs}; {seeds_note(records)}; "
+           f"{args.steps} steps per policy, "
            f"{args.episodes} evaluation episodes per task, {args.threads or 'all'} torch thread(s) per job; "
            "cells are mean ± sd over seeds of the per-seed values (just the mean where one seed ran). "
            f"Wall time of the {len(args.job_seconds)} jobs, one after another: {wall:.0f} min (demos, pretraining, "
@@ -618,9 +635,10 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
                                      and r["cue_lag"] == table.cue_lags[0]]
     if recs:
         fig, ax = plt.subplots(figsize=(4.5, 3.2))
-        for row in table.rows:
-            pts = [(r, np.mean([x["p_switch_model"] for x in sel])) for r in table.replans
-                   if (sel := select(recs, row=row, replan=r))]
+        tasks = group_tasks(table.groups[0])
+        for row in table.rows:  # as the table's cells: tasks averaged per seed, undefined ones left out
+            pts = [(r, np.mean(v)) for r in table.replans
+                   if (v := per_seed(select(recs, row=row, replan=r), "p_switch_model", tasks))]
             if pts:
                 ax.plot(*zip(*pts), marker="o", label=ROWS[row].label)
         ax.axhline(0.5, color="grey", ls=":", label="1 - 1/M, M = 2")
@@ -646,11 +664,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="tables to run and render (icc and p_switch read the main table's jobs)")
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS,
                     help="run only the jobs on these families (e.g. one process per family group on a "
-                         "machine with spare cores, each with its own --out; then --render with no --groups)")
+                         "machine with spare cores; processes may share one --out if they name the same --tables)")
     ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
                     help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows, or split a "
-                         "one-task table such as lag_sweep over processes: give each process its own --out, "
-                         "then --render)")
+                         "one-task table such as lag_sweep over processes)")
     ap.add_argument("--steps", type=int, default=1000, help="optimiser steps of every policy (the same for all rows)")
     ap.add_argument("--episodes", type=int, default=50, help="closed-loop evaluation episodes per task")
     ap.add_argument("--threads", type=int, default=0,
@@ -659,8 +676,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default="results/paper_tables", help="results folder: records, tables, figures")
     ap.add_argument("--runs", default="runs/paper_tables", help="where the jobs' run folders (checkpoints) go")
     ap.add_argument("--render", action="store_true",
-                    help="run nothing: render the tables from the jobs that have finished (e.g. after jobs "
-                         "were run by several processes with --groups or --rows)")
+                    help="run nothing: render the tables from the jobs that have finished (e.g. every table, "
+                         "after processes ran some of them)")
     ap.add_argument("--fast", action="store_true",
                     help="tiny everything, one group per table: runs every code path in about a minute "
                          "(its numbers mean nothing; written under runs/paper_tables_fast by default)")
@@ -687,27 +704,18 @@ def main(argv=None) -> None:
         tables = {n: dataclasses.replace(t, groups=(FAST_GROUP,), cue_lags=t.cue_lags[:1], replans=t.replans[-2:])
                   for n, t in tables.items()}
     args.table_specs = tables  # the renderer reads the same grids
-    jobs = jobs_to_run(tables, args.seeds, args.groups, args.rows)
+    jobs = [] if args.render else jobs_to_run(tables, args.seeds, args.groups, args.rows)
     os.makedirs(args.out, exist_ok=True)
-    records_path = os.path.join(args.out, "records.json")
-    seconds_path = os.path.join(args.out, "job_seconds.json")  # wall time of each job when it ran
+    seconds_path = os.path.join(args.out, "job_seconds.json")  # every finished job's wall time, kept
     stored = read_json(seconds_path) if os.path.exists(seconds_path) else {}
-    args.job_seconds = {}
-    records: list[dict] = []
     t0 = time.time()
     for i, job in enumerate(jobs):
         print(f"\n=== job {i + 1}/{len(jobs)}: {job.row} on {job.group}, cue lag "
               f"{job.cue_lag or 'benchmark'}, r = {job.replan}, seed {job.seed} "
               f"({(time.time() - t0) / 60:.1f} min so far)", flush=True)
-        t_job, key = time.time(), job.folder("")
-        new, ran = run_job(job, args)
-        stored[key] = time.time() - t_job if ran else stored.get(key)
-        if new:
-            args.job_seconds[key] = stored[key]
-        records += new
-        write_json(records_path, records)
-        write_json(seconds_path, stored)
-        write_outputs(records, None, args)
+        if run_job(job, args):
+            write_outputs(gather(tables, stored, args), None, args)
+    records = gather(tables, stored, args)
     efficiency_path, efficiency = os.path.join(args.out, "efficiency.json"), None
     if "efficiency" in args.tables and args.render and os.path.exists(efficiency_path):
         efficiency = read_json(efficiency_path)  # --render measures nothing either
@@ -718,11 +726,24 @@ def main(argv=None) -> None:
     print(f"\n{len(jobs)} jobs in {(time.time() - t0) / 60:.1f} min; written: {', '.join(files)}")
 
 
+def gather(tables: dict, stored: dict, args) -> list[dict]:
+    """The records of every finished job of ``tables`` on the seeds, whichever process ran it
+    (so processes that split the jobs with --groups or --rows may share one --out), and their
+    wall times (into ``args.job_seconds`` and, merged with ``stored``, job_seconds.json)."""
+    records, args.job_seconds = [], {}
+    for job in jobs_to_run(tables, args.seeds):
+        new = job_records(job, args)
+        if new:
+            records += new
+            args.job_seconds[job.folder("")] = stored[job.folder("")] = job_seconds(job, args, stored)
+    write_json(os.path.join(args.out, "records.json"), records)
+    write_json(os.path.join(args.out, "job_seconds.json"), stored)
+    return records
+
+
 def write_outputs(records, efficiency, args) -> list[str]:
-    path = os.path.join(args.out, "tables.md")
-    with open(path + ".tmp", "w") as f:
-        f.write(render(records, efficiency, args) + "\n")
-    os.replace(path + ".tmp", path)
+    path, text = os.path.join(args.out, "tables.md"), render(records, efficiency, args) + "\n"
+    atomic_write(path, lambda f: f.write(text.encode()))
     return [os.path.join(args.out, "records.json"), path] + plot_figures(records, args.out, args.table_specs)
 
 

@@ -222,6 +222,14 @@ def test_fast_mode_runs_every_table_and_a_second_call_reads_the_jobs_back(tmp_pa
     pt.main(["--fast", "--render", "--out", empty, "--tables", "main"])
     assert json.load(open(os.path.join(empty, "records.json"))) == []
     assert "| frame-only | - | - |" in open(os.path.join(empty, "tables.md")).read()
+    # Another results folder over the same runs (as when processes split the jobs) finds every
+    # job and its wall time, which each job keeps in its run folder.
+    other = str(tmp_path / "other")
+    pt.main(["--fast", "--render", "--out", other, "--runs", os.path.join(out, "runs")])
+    assert len(json.load(open(os.path.join(other, "records.json")))) == len(records)
+    seconds = json.load(open(os.path.join(other, "job_seconds.json")))
+    assert len(seconds) == len({(r["row"], r["group"], r["cue_lag"], r["replan"]) for r in records})
+    assert all(v > 0 for v in seconds.values())
 
 
 # ----------------------------------------------------------------------------- the committed results
@@ -269,8 +277,9 @@ def test_one_job_of_the_main_table_reproduces_its_record(tmp_path, monkeypatch):
     6 minutes on 2 cores) and compares with the committed record."""
     monkeypatch.chdir(os.path.dirname(RESULTS) + "/..")
     args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
-    records, ran = pt.run_job(pt.Job("intent", "multi_goal", 0, 4, 10), args)
-    assert ran
+    job = pt.Job("intent", "multi_goal", 0, 4, 10)
+    assert pt.run_job(job, args)
+    records = pt.job_records(job, args)
     for r in records:
         stored = next(c for c in committed_records() if c["row"] == "intent" and c["task"] == r["task"]
                       and c["seed"] == 10 and c["cue_lag"] == 0 and c["replan"] == 4)
