@@ -10,7 +10,19 @@ intent from one input at a time, on three quarters of the episodes, and scored o
     window, U_t                   g_phi's output, what the fusion attends to
 
 A probe near 1 on the pixels and near chance on U_t says the cue is in the window but the
-encoder drops it; near 1 on U_t says the code holds the cue and the policy does not use it.
+encoder drops it; near 1 on U_t says the code holds the cue, and the policy's own stages say
+whether it reaches the action:
+
+    e_t                           the pooled history-evidence token (Eq. 5), a probe
+    fusion's addition             sigma(alpha) MHA(LN(F_t), U~_t, U~_t) of Eq. 6, pooled over
+                                  the context tokens, a probe
+    chunk toward the intent       the share of sampled chunks (8 per decision) whose mean
+                                  planar motion (the first two action values) is nearest the
+                                  expert's mean motion for the episode's intent: no fitting
+    chunk, swapped history        the same with the window of a decision of another episode
+                                  with another intent: the share nearest *that* intent's
+                                  motion. Near the first share: the chunk follows the history;
+                                  near 1 - it: the history is ignored
 The probes read only where the control sits at chance: across episodes the layout varies, and
 where it correlates with the intent the current frame predicts it without any history (the
 script says so for such a task). Probes are linear and fitted on about 150 decisions, so a
@@ -82,7 +94,8 @@ def probe_accuracy(x: np.ndarray, y: np.ndarray, train: np.ndarray, weight_decay
 
 
 def probe_task(policy: ivm.IntentVLAPolicy, demos) -> dict:
-    """The four probes' held-out accuracies on one task's demos, with chance and counts."""
+    """The probes' held-out accuracies and the chunk shares on one task's demos, with chance,
+    counts and the fusion gate."""
     cfg, enc = policy.config, policy.model.history_encoder
     rows = decision_rows(demos)
     if len(rows) == 0:
@@ -106,7 +119,49 @@ def probe_task(policy: ivm.IntentVLAPolicy, demos) -> dict:
     return {"task": demos.task_id, "n_decisions": len(rows), "n_test": int((~train).sum()),
             "window_frames": int(spec.n_frames), "pixels_side": int(pixels.shape[-1]),
             "chance": float(np.bincount(test_y).max() / len(test_y)),
-            **{name: probe_accuracy(f.numpy(), y, train) for name, f in feats.items()}}
+            **{name: probe_accuracy(f.numpy(), y, train) for name, f in feats.items()},
+            **policy_reads(policy, demos, rows, y, train)}
+
+
+def swap_partners(y: np.ndarray) -> np.ndarray:
+    """For each decision i, a decision j with another intent (y[j] != y[i]), spread over all of
+    them: the window swapped in by the 'chunk, swapped history' measure."""
+    return np.array([np.flatnonzero(y != y[i])[i % int((y != y[i]).sum())] for i in range(len(y))])
+
+
+def policy_reads(policy: ivm.IntentVLAPolicy, demos, rows: np.ndarray, y: np.ndarray, train) -> dict:
+    """Where the intent goes after U_t: probes of e_t and of the fusion's addition, and whether
+    the sampled chunks move toward the intent, with the decision's own window and with the
+    window of a decision with another intent swapped in (see the module docstring)."""
+    data = train_toy.DemoBatches(policy, [demos], batch_size=len(rows))
+    model = policy.model
+    batch = data.batch(torch.as_tensor(rows))
+    with torch.no_grad():
+        inputs = policy.model_batch(batch)
+        feats, _ = model.context_encoder(inputs["image"], inputs["instruction_ids"], inputs["proprio"])
+        u_tilde, e = model.history_projection(model.encode_history(inputs))
+        added = model.fusion(feats, u_tilde) - feats
+    expert = batch["actions"][..., :2].mean(-2)  # (N, 2) the expert chunk's mean planar motion
+    classes = np.unique(y)
+    means = torch.stack([expert[torch.as_tensor(y == c)].mean(0) for c in classes])  # (M, 2)
+    if len(classes) < 2:
+        raise ValueError(f"{demos.task_id}: every decision has intent {classes.tolist()}; accepted: a task "
+                         "whose last ambiguity windows end in two or more intents (e.g. the multi-goal family)")
+    other = swap_partners(y)
+    swapped = {k: (v[torch.as_tensor(other)] if k in ("history_tokens", "history_images") else v)
+               for k, v in batch.items()}
+
+    def toward(b, labels) -> float:
+        torch.manual_seed(0)
+        motion = policy.generate_chunks(b, 8)[..., :2].mean(-2)  # (N, 8, 2)
+        nearest = classes[torch.cdist(motion, means.expand(len(motion), -1, -1)).argmin(-1).numpy()]
+        return float((nearest == labels[:, None]).mean())
+
+    return {"gate sigma(alpha)": float(torch.sigmoid(model.fusion.alpha.detach())),
+            "e_t": probe_accuracy(e.numpy(), y, train),
+            "fusion's addition": probe_accuracy(added.mean(1).numpy(), y, train),
+            "chunk toward the intent": toward(batch, y),
+            "chunk, swapped history": toward(swapped, y[other])}
 
 
 def main(argv=None) -> None:
@@ -129,18 +184,22 @@ def main(argv=None) -> None:
     # its g_phi never saw them, so the probes measure the trained code, not its memory of them.
     demos = [toy_env.collect_demos(t, cfg.n_demos, (cfg.seed + PROBE_SEED_OFFSET) % 1000, policy.config.image_size,
                                    perturb=cfg.demo_perturb, cue_lag=cfg.task_cue_lag(t)) for t in cfg.task_ids()]
-    results = [probe_task(policy, d) for d in demos]
+    try:
+        results = [probe_task(policy, d) for d in demos]
+    except ValueError as err:  # a task these probes cannot read (one intent at every decision)
+        ap.error(str(err))
     if args.json:
         write_json(args.json, {"command": "python -m benchmarks.probe_history " + " ".join(
             argv if argv is not None else sys.argv[1:]), "results": results})
-    names = [k for k in results[0] if k.startswith(("current", "window,"))]
+    names = [k for k in results[0] if k.startswith(("current", "window,", "e_t", "fusion", "chunk"))]
     print(f"Held-out accuracy of linear probes of the intent at the demos' decisions ({args.run}):\n")
     print("| task | decisions (test) | chance | " + " | ".join(names) + " |")
     print("|" + " --- |" * (len(names) + 3))
     for r in results:
         print(f"| {r['task'].split('/')[-1]} | {r['n_decisions']} ({r['n_test']}) | {r['chance']:.2f} | "
               + " | ".join(f"{r[n]:.2f}" for n in names) + " |")
-    print(f"\nwindow: {results[0]['window_frames']} frames; pixels at {results[0]['pixels_side']} px")
+    print(f"\nwindow: {results[0]['window_frames']} frames; pixels at {results[0]['pixels_side']} px; "
+          f"fusion gate sigma(alpha) = {results[0]['gate sigma(alpha)']:.2f}")
     for r in results:  # the control must sit at chance for the window probes to isolate the history
         if r["current frame, g_phi tokens"] > r["chance"] + 2 * np.sqrt(r["chance"] * (1 - r["chance"]) / r["n_test"]):
             print(f"note: on {r['task']} the current frame alone predicts the intent above chance (the layout "

@@ -30,12 +30,19 @@ def test_probe_is_right_on_separable_labels_and_near_chance_on_noise():
     assert ph.probe_accuracy(x, y, train) == pytest.approx(1 / 3, abs=0.15)
 
 
+def test_swapped_window_comes_from_a_decision_with_another_intent():
+    y = np.array([0, 0, 1, 2, 1, 0, 2])
+    other = ph.swap_partners(y)
+    assert (y[other] != y).all()
+    assert len(set(other[y == 0].tolist())) > 1  # spread over the partners, not always the first
+
+
 def test_readme_probe_table_is_the_committed_one():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     saved = json.load(open(os.path.join(root, "results", "paper_tables", "probe_history_multi_goal.json")))
     readme = open(os.path.join(root, "README.md")).read()
     keys = ("chance", "current frame, g_phi tokens", "window, pixels g_phi sees", "window, g_phi per-frame",
-            "window, U_t")
+            "window, U_t", "e_t", "fusion's addition", "chunk toward the intent", "chunk, swapped history")
     for r in saved["results"]:
         line = f"  | {r['task'].split('/')[-1].removesuffix('-v0')} | " + " | ".join(f"{r[k]:.2f}" for k in keys) + " |"
         assert line in readme, line
