@@ -11,7 +11,8 @@ families at their benchmark lags is a row of the main, window, encoder and compo
 Each job has its own run folder under ``--runs`` (runs/paper_tables); a finished one is read
 back, an unfinished one is resumed, so the command continues where it stopped; ``--groups``
 and ``--rows`` split the jobs over processes, which may share one ``--out`` if they name the
-same ``--tables``. After each job every table is rendered again from every finished job of
+same ``--tables``, ``--seeds``, ``--runs``, ``--steps`` and ``--episodes`` (such a process
+measures no efficiency: another may be training beside it). After each job every table is rendered again from every finished job of
 those tables, whichever process ran it (its wall time is kept in its run folder): a table averages
 the seeds on which all its jobs finished, and each claim line weighs the gaps it rests on
 against two standard errors (binomial, or the spread between seeds where that is larger):
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import json
 import math
 import os
@@ -175,9 +177,13 @@ def run_job(job: Job, args) -> bool:
     if os.path.exists(os.path.join(cfg.out, train_toy.RESULTS_FILE)) and not train_toy.run_folder_mismatch(cfg):
         return False
     partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
+    path = os.path.join(cfg.out, JOB_SECONDS_FILE)
+    before = read_json(path)["seconds"] if partial and os.path.exists(path) else 0.0
     t0 = time.time()
-    train_toy.run(dataclasses.replace(cfg, resume=partial))
-    write_json(os.path.join(cfg.out, JOB_SECONDS_FILE), {"seconds": time.time() - t0})
+    try:  # a resumed job's time adds up over its parts (a part killed outright is not counted)
+        train_toy.run(dataclasses.replace(cfg, resume=partial))
+    finally:
+        write_json(path, {"seconds": before + time.time() - t0})
     return True
 
 
@@ -419,14 +425,15 @@ def main_claims(records, table: Table) -> list[str]:
 
 def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
     """All tables as one markdown text."""
-    wall = sum(v for v in args.job_seconds.values() if v is not None and math.isfinite(v)) / 60
+    timed = [v for v in args.job_seconds.values() if v is not None and math.isfinite(v)]
+    wall, untimed = sum(timed) / 60, len(args.job_seconds) - len(timed)
     out = ["# The paper's tables at toy scale", "",
            f"Rendered by `{args.command}` from the finished jobs under {args.runs}; {seeds_note(records)}; "
            f"{args.steps} steps per policy, "
            f"{args.episodes} evaluation episodes per task, {args.threads or 'all'} torch thread(s) per job; "
            "cells are mean ± sd over seeds of the per-seed values (just the mean where one seed ran). "
-           f"Wall time of the {len(args.job_seconds)} jobs, one after another: {wall:.0f} min (demos, pretraining, "
-           "training, evaluation).", ""]
+           f"Wall time of the {len(timed)} jobs, one after another: {wall:.0f} min (demos, pretraining, "
+           f"training, evaluation){f'; {untimed} more finished jobs have no time kept' if untimed else ''}.", ""]
     for name in args.tables:
         if name in ("icc", "p_switch", "efficiency"):
             continue
@@ -608,7 +615,7 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
         ax.legend(fontsize=6, ncol=3, loc="upper center")
         fig.tight_layout()
         written.append(os.path.join(out, "main.png"))
-        fig.savefig(written[-1], dpi=120)
+        atomic_write(written[-1], lambda f: fig.savefig(f, format="png", dpi=120))
         plt.close(fig)
     table = tables.get("lag_sweep")
     recs = [] if table is None else [r for r in table_records(records, table)[0]
@@ -628,7 +635,7 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
             ax.legend(fontsize=6)
         fig.tight_layout()
         written.append(os.path.join(out, "lag_sweep.png"))
-        fig.savefig(written[-1], dpi=120)
+        atomic_write(written[-1], lambda f: fig.savefig(f, format="png", dpi=120))
         plt.close(fig)
     table = tables.get("replan")
     recs = [] if table is None else [r for r in table_records(records, table)[0] if r["group"] == table.groups[0]
@@ -647,7 +654,7 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
         ax.legend(fontsize=7)
         fig.tight_layout()
         written.append(os.path.join(out, "p_switch_vs_r.png"))
-        fig.savefig(written[-1], dpi=120)
+        atomic_write(written[-1], lambda f: fig.savefig(f, format="png", dpi=120))
         plt.close(fig)
     return written
 
@@ -664,7 +671,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="tables to run and render (icc and p_switch read the main table's jobs)")
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS,
                     help="run only the jobs on these families (e.g. one process per family group on a "
-                         "machine with spare cores; processes may share one --out if they name the same --tables)")
+                         "machine with spare cores; processes may share one --out if they name the same --tables, "
+                         "--seeds, --runs, --steps and --episodes)")
     ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
                     help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows, or split a "
                          "one-task table such as lag_sweep over processes)")
@@ -708,22 +716,29 @@ def main(argv=None) -> None:
     os.makedirs(args.out, exist_ok=True)
     seconds_path = os.path.join(args.out, "job_seconds.json")  # every finished job's wall time, kept
     stored = read_json(seconds_path) if os.path.exists(seconds_path) else {}
+    efficiency_path = os.path.join(args.out, "efficiency.json")
     t0 = time.time()
     for i, job in enumerate(jobs):
         print(f"\n=== job {i + 1}/{len(jobs)}: {job.row} on {job.group}, cue lag "
               f"{job.cue_lag or 'benchmark'}, r = {job.replan}, seed {job.seed} "
               f"({(time.time() - t0) / 60:.1f} min so far)", flush=True)
         if run_job(job, args):
-            write_outputs(gather(tables, stored, args), None, args)
-    records = gather(tables, stored, args)
-    efficiency_path, efficiency = os.path.join(args.out, "efficiency.json"), None
-    if "efficiency" in args.tables and args.render and os.path.exists(efficiency_path):
-        efficiency = read_json(efficiency_path)  # --render measures nothing either
-    elif "efficiency" in args.tables:
+            publish(tables, stored, args, read_json(efficiency_path) if os.path.exists(efficiency_path) else None)
+    efficiency = read_json(efficiency_path) if os.path.exists(efficiency_path) else None
+    # A process running part of the jobs measures no latency: another may still be training beside it.
+    if "efficiency" in args.tables and not args.render and not args.groups and not args.rows:
         efficiency = run_efficiency(args)
         write_json(efficiency_path, efficiency)
-    files = write_outputs(records, efficiency, args)
+    files = publish(tables, stored, args, efficiency if "efficiency" in args.tables else None)
     print(f"\n{len(jobs)} jobs in {(time.time() - t0) / 60:.1f} min; written: {', '.join(files)}")
+
+
+def publish(tables: dict, stored: dict, args, efficiency) -> list[str]:
+    """Gather every finished job and write records, job times, tables and figures, holding
+    ``<out>/.render.lock`` so that processes sharing one --out write one at a time."""
+    with open(os.path.join(args.out, ".render.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes (or the process dies)
+        return write_outputs(gather(tables, stored, args), efficiency, args)
 
 
 def gather(tables: dict, stored: dict, args) -> list[dict]:

@@ -13,7 +13,7 @@ A probe near 1 on the pixels and near chance on U_t says the cue is in the windo
 encoder drops it; near 1 on U_t says the code holds the cue, and the policy's own stages say
 whether it reaches the action:
 
-    e_t                           the pooled history-evidence token (Eq. 5), a probe
+    e_t                           the history-evidence token W_e mean(U_t) (Eq. 5), a probe
     fusion's addition             sigma(alpha) MHA(LN(F_t), U~_t, U~_t) of Eq. 6, pooled over
                                   the context tokens, a probe
     chunk toward the intent       the share of sampled chunks (8 per decision) whose mean
@@ -21,8 +21,10 @@ whether it reaches the action:
                                   expert's mean motion for the episode's intent: no fitting
     chunk, swapped history        the same with the window of a decision of another episode
                                   with another intent: the share nearest *that* intent's
-                                  motion. Near the first share: the chunk follows the history;
-                                  near 1 - it: the history is ignored
+                                  motion (same noise). A chunk that follows the history scores
+                                  the first share in both; one that follows only the current
+                                  frame scores below it here. At chance in both, the intent in
+                                  U_t does not steer the chunk
 The probes read only where the control sits at chance: across episodes the layout varies, and
 where it correlates with the intent the current frame predicts it without any history (the
 script says so for such a task). Probes are linear and fitted on about 150 decisions, so a
@@ -152,8 +154,9 @@ def policy_reads(policy: ivm.IntentVLAPolicy, demos, rows: np.ndarray, y: np.nda
                for k, v in batch.items()}
 
     def toward(b, labels) -> float:
-        torch.manual_seed(0)
-        motion = policy.generate_chunks(b, 8)[..., :2].mean(-2)  # (N, 8, 2)
+        with torch.random.fork_rng():  # the same noise for both windows; the caller's RNG untouched
+            torch.manual_seed(0)
+            motion = policy.generate_chunks(b, 8)[..., :2].mean(-2)  # (N, 8, 2)
         nearest = classes[torch.cdist(motion, means.expand(len(motion), -1, -1)).argmin(-1).numpy()]
         return float((nearest == labels[:, None]).mean())
 
