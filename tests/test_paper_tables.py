@@ -232,6 +232,33 @@ def test_fast_mode_runs_every_table_and_a_second_call_reads_the_jobs_back(tmp_pa
     assert all(v > 0 for v in seconds.values())
 
 
+def test_a_resumed_jobs_time_adds_up_over_its_parts(tmp_path, monkeypatch):
+    """The part cut short (Ctrl-C) keeps its seconds; the resumed part adds to them; a fresh run
+    of a folder made by other settings starts from zero."""
+    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
+    job = pt.Job("frame", "default", 1, 4, 10)
+    folder = job.folder(str(tmp_path))
+    os.makedirs(folder)
+    open(os.path.join(folder, "run.json"), "w").write("{}")
+    clock = iter([100.0, 130.0, 200.0, 210.0, 300.0, 305.0])
+    monkeypatch.setattr(pt.time, "time", lambda: next(clock))
+    mismatch = {"why": ""}
+    monkeypatch.setattr(tt, "run_folder_mismatch", lambda cfg, finished=True: mismatch["why"] if finished is False else "no results")
+
+    def interrupted(cfg):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tt, "run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pt.run_job(job, args)
+    seconds = lambda: json.load(open(os.path.join(folder, pt.JOB_SECONDS_FILE)))["seconds"]  # noqa: E731
+    assert seconds() == 30.0
+    monkeypatch.setattr(tt, "run", lambda cfg: [])
+    assert pt.run_job(job, args) and seconds() == 40.0  # resumed: 30 + 10
+    mismatch["why"] = "other settings"
+    assert pt.run_job(job, args) and seconds() == 5.0
+
+
 # ----------------------------------------------------------------------------- the committed results
 RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "paper_tables")
 
