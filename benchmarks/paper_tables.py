@@ -12,10 +12,11 @@ Each job has its own run folder under ``--runs`` (runs/paper_tables); a finished
 back, an unfinished one is resumed, so the command continues where it stopped; ``--groups``
 and ``--rows`` split the jobs over processes, which may share one ``--out`` if they name the
 same ``--tables``, ``--seeds``, ``--runs``, ``--steps`` and ``--episodes`` (such a process
-measures no efficiency: another may be training beside it). After each job every table is rendered again from every finished job of
-those tables, whichever process ran it (its wall time is kept in its run folder): a table averages
-the seeds on which all its jobs finished, and each claim line weighs the gaps it rests on
-against two standard errors (binomial, or the spread between seeds where that is larger):
+measures no efficiency: another may be training beside it). After each job every table is
+rendered again from every finished job of those tables, whichever process ran it (its wall
+time is kept in its run folder): a table averages the seeds on which all its jobs finished,
+and each claim line weighs the gaps it rests on against two standard errors (binomial, or
+the spread between seeds where that is larger):
 
     <out>/records.json   one record per seed, row, task (train_toy's record, config left out)
     <out>/tables.md      the tables: mean +- sd over seeds per task, per family and overall,
