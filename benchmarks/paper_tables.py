@@ -170,12 +170,17 @@ def job_config(job: Job, args) -> train_toy.TrainConfig:
 JOB_SECONDS_FILE = "job_seconds.json"  # in a job's run folder: the wall time it took when it ran
 
 
+def finished(cfg: train_toy.TrainConfig) -> bool:
+    """Whether ``cfg.out`` holds a finished run of exactly these settings and this code."""
+    return os.path.exists(os.path.join(cfg.out, train_toy.RESULTS_FILE)) and not train_toy.run_folder_mismatch(cfg)
+
+
 def run_job(job: Job, args) -> bool:
     """Train and evaluate one job unless its folder already holds this job's finished run
     (resumed from its checkpoints if it stopped part-way); whether it ran now. Its wall time
     goes into its run folder, so whichever process renders the tables finds it."""
     cfg = job_config(job, args)
-    if os.path.exists(os.path.join(cfg.out, train_toy.RESULTS_FILE)) and not train_toy.run_folder_mismatch(cfg):
+    if finished(cfg):
         return False
     partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
     path = os.path.join(cfg.out, JOB_SECONDS_FILE)
@@ -192,11 +197,10 @@ def job_records(job: Job, args) -> list[dict]:
     """The records of one finished job (train_toy's, without the config, plus the job's row,
     group, cue lag, r and training steps/s); [] while it has not finished with this code."""
     cfg = job_config(job, args)
-    results = os.path.join(cfg.out, train_toy.RESULTS_FILE)
-    if not os.path.exists(results) or train_toy.run_folder_mismatch(cfg):
+    if not finished(cfg):
         return []
     out = []
-    for r in read_json(results):
+    for r in read_json(os.path.join(cfg.out, train_toy.RESULTS_FILE)):
         rec = {k: v for k, v in r.items() if k != "config"}
         rec.update(row=job.row, group=job.group, cue_lag=job.cue_lag, task_cue_lag=r.get("cue_lag"), replan=job.replan,
                    train_steps_per_s=_steps_per_s(r))
