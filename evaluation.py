@@ -130,7 +130,9 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     The random stream is seeded with the first seed, so one episode alone is reproducible;
     in a batch an episode's noise depends on its companions (same statistics, other draws).
     ``on_done(episode)`` is called as each episode ends. Each decision pair also records
-    the xy-only ICC-L2 and M (``info["num_intents"]``), so P_switch can be grouped by M."""
+    the xy-only ICC-L2 and M (``info["num_intents"]``), so P_switch can be grouped by M.
+    On multi-goal and bimanual tasks a frame counts as aliased up to the policy's drift
+    around the expert's waiting pose (``toy_env.WAIT_ALIAS_RADIUS``)."""
     if not seeds:
         return []
     spec = toy_env.TASKS[toy_env.resolve_task(task_id)]
@@ -138,13 +140,13 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     torch.manual_seed(seeds[0])
     eps = []
     for seed in seeds:
-        env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None,
-                               render_size=render_size, cue_lag=cue_lag)
+        env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None, render_size=render_size,
+                               cue_lag=cue_lag, wait_alias_radius=toy_env.WAIT_ALIAS_RADIUS)
         obs, info = env.reset(seed=seed)
         eps.append({"env": env, "obs": obs, "info": info, "rollout": policy.new_rollout(),
                     "prev": None,  # (chunk, samples, t) of the previous decision, if it was in a window
                     "icc": [], "icc_xy": [], "switches": [], "p_model": [], "m": [], "m_model": [],
-                    "theory": [], "frames": []})
+                    "frames": []})
     running, t = list(eps), 0
     while running:
         pobs = [policy_obs(e["obs"], e["info"], spec.instruction) for e in running]
@@ -172,7 +174,6 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
                     e["icc_xy"].append(icc_l2(old_chunk, chunk, r, xy_dims(chunk.shape[-1])))
                     e["switches"].append((u.chunk_intent(old_chunk[r:]), u.chunk_intent(chunk)))
                     e["m"].append(int(info["num_intents"]))
-                    e["theory"].append(p_switch_theory(info["num_intents"]))
                     if sampled is not None and old_samples is not None:
                         n_z = spec.num_intents
                         p_old = intent_distribution([u.chunk_intent(c[r:]) for c in old_samples], n_z)
@@ -191,7 +192,7 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
             if on_done is not None:
                 on_done(e)
         running = [e for e in running if not e["done"]]
-    keys = ("success", "steps", "icc", "icc_xy", "switches", "p_model", "m", "m_model", "theory", "frames")
+    keys = ("success", "steps", "icc", "icc_xy", "switches", "p_model", "m", "m_model", "frames")
     return [{k: e[k] for k in keys} for e in eps]
 
 
@@ -228,7 +229,7 @@ def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: i
     icc = np.array([x for e in eps for x in e["icc"]])
     icc_xy = np.array([x for e in eps for x in e["icc_xy"]])
     pm = [x for e in eps for x in e["p_model"]]
-    th = [x for e in eps for x in e["theory"]]
+    th = [p_switch_theory(m) for e in eps for m in e["m"]]
     pairs = [(x, a, b, m) for e in eps for x, (a, b), m in zip(e["icc"], e["switches"], e["m"])]
     model_by_m = [(x, m) for e in eps for x, m in zip(e["p_model"], e["m_model"])]
 

@@ -88,6 +88,13 @@ AT_TOL = 1e-3  # the expert counts as "at" a point closer than this
 REST_TOL = PLACE_HALF  # a released object rests on a place if its centre lies on it (Chebyshev)
 DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
 CENTRE_RADIUS = 0.4 * MAX_SPEED  # OppositeGrid: 4-way alias here (carries hit the centre exactly)
+# Multi-goal and bimanual tasks, closed-loop evaluation of a learned policy (``make_env(...,
+# wait_alias_radius=WAIT_ALIAS_RADIUS)``): a frame counts as aliased while the scene is within
+# half a control step of the pose the expert waits in. The expert sits there exactly (its
+# frames are the same for every intent, and its demos mark only those), but a learned policy
+# drifts a little while it waits; any first step out of the pose moves MAX_SPEED, so a gripper
+# nearer than half a step is nearer the pose than to any intent's first step.
+WAIT_ALIAS_RADIUS = 0.5 * MAX_SPEED
 DEFAULT_IMAGE_SIZE = 48
 CUE_START = 1  # multi-goal tasks: the first frame of the transient cue (frame 0 shows none)
 FLASH_STEPS = 2  # PickFlashedBlock: frames the marker shows (fewer than a stride of 4)
@@ -356,9 +363,16 @@ class AliasedTableEnv(gym.Env):
     grasp_offsets = ((0.0, 0.0),)  # points on the object (its frame) a gripper can hold
 
     def __init__(self, render_mode: str | None = None, image_size: int = DEFAULT_IMAGE_SIZE,
-                 render_size: int = 256, cue_lag: int | None = None):
+                 render_size: int = 256, cue_lag: int | None = None, wait_alias_radius: float = AT_TOL):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}; accepted: None or 'rgb_array'")
+        if isinstance(wait_alias_radius, bool) or not isinstance(wait_alias_radius, (int, float)) \
+                or not AT_TOL <= wait_alias_radius <= MAX_SPEED:
+            raise ValueError(f"wait_alias_radius={wait_alias_radius!r}; accepted: a number in "
+                             f"[{AT_TOL}, {MAX_SPEED}] (AT_TOL: the expert's exact waiting pose)")
+        # Multi-goal and bimanual tasks: how near the waiting pose a frame counts as aliased
+        # (info["ambiguous"]); see WAIT_ALIAS_RADIUS.
+        self.wait_alias_radius = float(wait_alias_radius)
         for name, value in (("image_size", image_size), ("render_size", render_size)):
             if not isinstance(value, (int, np.integer)) or not 16 <= value <= 1024:
                 raise ValueError(f"{name}={value!r}; accepted: an int in [16, 1024]")
@@ -889,8 +903,9 @@ class _TransientCueEnv(AliasedTableEnv):
     def cue_over(self) -> bool:
         return self.elapsed >= CUE_START + self.cue_steps
 
-    def _waiting_pose(self) -> bool:
-        """Whether the scene is in the intent-free pose the expert waits in."""
+    def _waiting_pose(self, tol: float = AT_TOL) -> bool:
+        """Whether the scene is in the intent-free pose the expert waits in (grippers and the
+        object within ``tol`` of it)."""
         raise NotImplementedError
 
     def _in_hold(self):
@@ -898,8 +913,9 @@ class _TransientCueEnv(AliasedTableEnv):
 
     def _alias_count(self):
         # Before the cue and after it, while the expert waits, every intent's frame is the same
-        # (before the cue no history can tell either: the cue is still to come).
-        return self.task.num_intents if self._waiting_pose() and not self.cue_visible() else 1
+        # (before the cue no history can tell either: the cue is still to come); a learned
+        # policy's frames count up to its drift (wait_alias_radius).
+        return self.task.num_intents if self._waiting_pose(self.wait_alias_radius) and not self.cue_visible() else 1
 
     def _phase(self):
         if self.cue_visible():
@@ -943,8 +959,8 @@ class PickFlashedBlockEnv(_TransientCueEnv):
     def _block_untouched(self) -> bool:
         return not self.holding and np.abs(np.array(self.obj.position) - self.places[self.start_place]).max() < 1e-9
 
-    def _waiting_pose(self):
-        return self._block_untouched() and np.hypot(*(np.array(self.agent.position) - self.home)) < AT_TOL
+    def _waiting_pose(self, tol=AT_TOL):
+        return self._block_untouched() and np.hypot(*(np.array(self.agent.position) - self.home)) < tol
 
     def expert_hold(self):
         return self.home if not self.hold_done and self._block_untouched() else None
@@ -1021,9 +1037,9 @@ class InspectLabelAndPlaceEnv(_TransientCueEnv):
             side = -1.0 if self.label == 0 else 1.0
             draw_square(img, self.scanner[0] + side * (PLACE_HALF + 0.07), self.scanner[1], 0.05, CUE_RGB)
 
-    def _waiting_pose(self):
-        return np.hypot(*(np.array(self.agent.position) - self.scanner)) < AT_TOL and \
-            np.hypot(*(np.array(self.obj.position) - self.scanner)) < 1e-3
+    def _waiting_pose(self, tol=AT_TOL):
+        return np.hypot(*(np.array(self.agent.position) - self.scanner)) < tol and \
+            np.hypot(*(np.array(self.obj.position) - self.scanner)) < tol
 
     def expert_hold(self):
         if self.hold_done:
@@ -1115,15 +1131,16 @@ class _HandoffEnv(AliasedTableEnv):
     def _is_success(self):
         return bool(self.handed_over and self.rested_on[2 - 2 * self.direction] > 0)
 
-    def _waiting_pose(self) -> bool:
-        """Whether the scene is in the handoff pose the expert waits in."""
+    def _waiting_pose(self, tol: float = AT_TOL) -> bool:
+        """Whether the scene is in the handoff pose the expert waits in (grippers within
+        ``tol`` of their poses)."""
         raise NotImplementedError
 
     def _in_hold(self):
         return self.handed_over and not self.hold_done and self._waiting_pose()
 
     def _alias_count(self):
-        return 2 if self._waiting_pose() else 1
+        return 2 if self._waiting_pose(self.wait_alias_radius) else 1
 
     def _holders(self) -> list[int]:
         return [k for k, j in enumerate(self.joints) if j is not None]
@@ -1133,8 +1150,8 @@ class _HandoffEnv(AliasedTableEnv):
             return int(self.holding)
         return 3 if len(self._holders()) == 1 else 2
 
-    def _at(self, k: int, point) -> bool:
-        return bool(np.hypot(*(np.array(self.agents[k].position) - point)) < AT_TOL)
+    def _at(self, k: int, point, tol: float = AT_TOL) -> bool:
+        return bool(np.hypot(*(np.array(self.agents[k].position) - point)) < tol)
 
     def scripted_action(self) -> np.ndarray:
         """The expert's action (``expert_action`` calls it)."""
@@ -1216,9 +1233,9 @@ class HandOverPillBottleEnv(_HandoffEnv):
         if not self.holding and self.rested_on[1] > 0:
             self.handed_over = True
 
-    def _waiting_pose(self):
+    def _waiting_pose(self, tol=AT_TOL):
         return (not self.holding and self.rested_on[1] > 0 and not any(self.grippers_closed)
-                and self._at(0, self.homes[0]) and self._at(1, self.homes[1]))
+                and self._at(0, self.homes[0], tol) and self._at(1, self.homes[1], tol))
 
     def scripted_action(self):
         s, r = self.source, 1 - self.source
@@ -1272,9 +1289,9 @@ class HandOverRollerEnv(_HandoffEnv):
         if len(self._holders()) == 2:
             self.handed_over = True
 
-    def _waiting_pose(self):
-        return len(self._holders()) == 2 and self._at(0, self.handoff_pose(0)) and \
-            self._at(1, self.handoff_pose(1))
+    def _waiting_pose(self, tol=AT_TOL):
+        return len(self._holders()) == 2 and self._at(0, self.handoff_pose(0), tol) and \
+            self._at(1, self.handoff_pose(1), tol)
 
     def scripted_action(self):
         s, r = self.source, 1 - self.source

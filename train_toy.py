@@ -750,10 +750,11 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
     task_ids = cfg.task_ids()
     if rank:  # rank 0 writes the demo cache first, then the others read it
         dist.barrier()
-    demos = load_demos(task_ids, cfg)
+    demos = {} if cfg.eval_only else load_demos(task_ids, cfg)  # evaluating reads no demos
     if world > 1 and rank == 0:
         dist.barrier()
-    print(f"demos: {', '.join(f'{toy_env.TASKS[k].name} {len(d):,} frames' for k, d in demos.items())}")
+    if demos:
+        print(f"demos: {', '.join(f'{toy_env.TASKS[k].name} {len(d):,} frames' for k, d in demos.items())}")
     policies, logs = {}, {}
     for variant in cfg.variants():
         if cfg.eval_only:

@@ -170,9 +170,26 @@ def job_config(job: Job, args) -> train_toy.TrainConfig:
 JOB_SECONDS_FILE = "job_seconds.json"  # in a job's run folder: the wall time it took when it ran
 
 
+def stored_code(cfg: train_toy.TrainConfig) -> str | None:
+    """The code version (``train_toy.code_version``) that evaluated the finished run of exactly
+    these settings in ``cfg.out``; None if there is none."""
+    path = os.path.join(cfg.out, train_toy.RESULTS_FILE)
+    if not os.path.exists(path) or train_toy.run_folder_mismatch(cfg):
+        return None
+    versions = {r.get("code_version") for r in read_json(path)}
+    return versions.pop() if len(versions) == 1 else "mixed"
+
+
 def finished(cfg: train_toy.TrainConfig) -> bool:
-    """Whether ``cfg.out`` holds a finished run of exactly these settings and this code."""
-    return os.path.exists(os.path.join(cfg.out, train_toy.RESULTS_FILE)) and not train_toy.run_folder_mismatch(cfg)
+    """Whether ``cfg.out`` holds a finished run of exactly these settings, evaluated by this code."""
+    return stored_code(cfg) == train_toy.code_version()
+
+
+def outdated(jobs: list[Job], args) -> list[str]:
+    """The run folders of ``jobs`` that hold a finished run of their settings evaluated by
+    other code: the tables leave them out until they are evaluated again (--reevaluate)."""
+    now = train_toy.code_version()
+    return [job.folder(args.runs) for job in jobs if stored_code(job_config(job, args)) not in (None, now)]
 
 
 def run_job(job: Job, args) -> bool:
@@ -182,6 +199,9 @@ def run_job(job: Job, args) -> bool:
     cfg = job_config(job, args)
     if finished(cfg):
         return False
+    if stored_code(cfg) is not None:  # trained, evaluated by other code: --reevaluate said so
+        reevaluate(cfg)
+        return True
     partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
     path = os.path.join(cfg.out, JOB_SECONDS_FILE)
     before = read_json(path)["seconds"] if partial and os.path.exists(path) else 0.0
@@ -191,6 +211,16 @@ def run_job(job: Job, args) -> bool:
     finally:
         write_json(path, {"seconds": before + time.time() - t0})
     return True
+
+
+def reevaluate(cfg: train_toy.TrainConfig) -> None:
+    """Evaluate a finished job's stored policies again with this code (``train_toy`` with
+    --eval-only), for a change of the evaluation side only; each record keeps the code version
+    that trained its policy as ``trained_by``. The job's kept wall time stays the training's."""
+    path = os.path.join(cfg.out, train_toy.RESULTS_FILE)
+    trained_by = {r["policy"]: r.get("trained_by", r.get("code_version")) for r in read_json(path)}
+    records = train_toy.run(dataclasses.replace(cfg, eval_only=True))
+    write_json(path, [{**r, "trained_by": trained_by.get(r["policy"])} for r in records])
 
 
 def job_records(job: Job, args) -> list[dict]:
@@ -688,6 +718,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "machine without slowing both down (its tables say so)")
     ap.add_argument("--out", default="results/paper_tables", help="results folder: records, tables, figures")
     ap.add_argument("--runs", default="runs/paper_tables", help="where the jobs' run folders (checkpoints) go")
+    ap.add_argument("--reevaluate", action="store_true",
+                    help="evaluate again, on their stored policies, the finished jobs that other code evaluated "
+                         "(after a change of evaluation code only: the policies are not trained again); without "
+                         "it such jobs are refused")
     ap.add_argument("--render", action="store_true",
                     help="run nothing: render the tables from the jobs that have finished (e.g. every table, "
                          "after processes ran some of them)")
@@ -718,6 +752,11 @@ def main(argv=None) -> None:
                   for n, t in tables.items()}
     args.table_specs = tables  # the renderer reads the same grids
     jobs = [] if args.render else jobs_to_run(tables, args.seeds, args.groups, args.rows)
+    old = [] if args.reevaluate else outdated(jobs, args)
+    if old:
+        ap.error(f"{len(old)} finished jobs were evaluated by other code than this ({train_toy.code_version()}), "
+                 f"e.g. {old[0]}; accepted: --reevaluate (if only evaluation code changed: their policies are "
+                 "evaluated again) or another --runs (everything trained again)")
     os.makedirs(args.out, exist_ok=True)
     seconds_path = os.path.join(args.out, "job_seconds.json")  # every finished job's wall time, kept
     stored = read_json(seconds_path) if os.path.exists(seconds_path) else {}

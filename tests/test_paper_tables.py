@@ -232,6 +232,33 @@ def test_fast_mode_runs_every_table_and_a_second_call_reads_the_jobs_back(tmp_pa
     assert all(v > 0 for v in seconds.values())
 
 
+def test_jobs_evaluated_by_other_code_are_refused_or_evaluated_again_untrained(tmp_path, monkeypatch):
+    """A finished job whose records other code evaluated is left out of the tables, refused
+    without --reevaluate, and with it evaluated again on its stored policy (not trained), its
+    records naming the code that trained it."""
+    out = str(tmp_path / "tables")
+    pt.main(["--fast", "--out", out, "--tables", "encoder"])
+    args = pt.build_parser().parse_args(["--fast", "--runs", os.path.join(out, "runs")])
+    job = pt.Job("intent_cnn", pt.FAST_GROUP, 0, 4, pt.SUITE_SEEDS[0])
+    path = os.path.join(job.folder(args.runs), tt.RESULTS_FILE)
+    stored = json.load(open(path))
+    json.dump([{**r, "code_version": "0" * 16} for r in stored], open(path, "w"))
+    pt.main(["--fast", "--render", "--out", out, "--tables", "encoder"])
+    assert {r["row"] for r in json.load(open(os.path.join(out, "records.json")))} == {"intent"}
+    with pytest.raises(SystemExit):
+        pt.main(["--fast", "--out", out, "--tables", "encoder"])
+
+    def no_training(*a, **k):
+        raise AssertionError("trained again")
+
+    monkeypatch.setattr(tt, "train_policy", no_training)
+    pt.main(["--fast", "--out", out, "--tables", "encoder", "--reevaluate"])
+    again = json.load(open(path))
+    assert [(r["code_version"], r["trained_by"]) for r in again] == [(tt.code_version(), "0" * 16)]
+    assert again[0]["success_rate"] == stored[0]["success_rate"]
+    assert len(json.load(open(os.path.join(out, "records.json")))) == 2
+
+
 def test_a_resumed_jobs_time_adds_up_over_its_parts(tmp_path, monkeypatch):
     """The part cut short (Ctrl-C) keeps its seconds; the resumed part adds to them; a fresh run
     of a folder made by other settings starts from zero."""

@@ -514,3 +514,31 @@ def test_bimanual_bad_input_is_clear():
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(3,\).*accepted: \(6,\) = \[left_x"):
         env.step(np.zeros(3))
+
+
+@pytest.mark.parametrize("task_id", MULTI_GOAL + BIMANUAL)
+def test_a_policy_drifting_in_the_wait_counts_as_aliased_only_in_evaluation(task_id):
+    """The expert's demos mark only the exact waiting pose; closed-loop evaluation
+    (``wait_alias_radius=WAIT_ALIAS_RADIUS``) also counts a gripper drifted less than half a
+    control step from it, and not one a whole step out."""
+    spec = toy_env.TASKS[task_id]
+    for radius, drifts in ((toy_env.AT_TOL, {0.0: True, 0.02: False}),
+                           (toy_env.WAIT_ALIAS_RADIUS, {0.0: True, 0.02: True, 0.03: True, toy_env.MAX_SPEED: False})):
+        for drift, aliased in drifts.items():
+            env = toy_env.make_env(task_id, cue_lag=8, wait_alias_radius=radius).unwrapped
+            env.reset(seed=3)
+            while not env._in_hold():  # the expert's wait, after the cue (multi-goal) or the handover
+                env.step(toy_env.expert_action(env))
+            for body in env.agents:  # every gripper (and what it holds) drifts the same way
+                body.position = tuple(np.array(body.position) + [drift, 0.0])
+            if getattr(env, "holding", False) and env.n_grippers == 1:
+                env.obj.position = tuple(np.array(env.obj.position) + [drift, 0.0])
+            info = env._info()
+            assert info["ambiguous"] is aliased, (radius, drift)
+            assert info["num_intents"] == (spec.num_intents if aliased else 1)
+
+
+def test_wait_alias_radius_outside_its_range_is_refused():
+    for bad in (0.0, 0.5, True, "0.03"):
+        with pytest.raises(ValueError, match=r"wait_alias_radius=.*; accepted: a number in \[0.001, 0.07\]"):
+            toy_env.make_env("PickFlashedBlock", wait_alias_radius=bad)
