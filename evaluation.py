@@ -131,8 +131,9 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     in a batch an episode's noise depends on its companions (same statistics, other draws).
     ``on_done(episode)`` is called as each episode ends. Each decision pair also records
     the xy-only ICC-L2 and M (``info["num_intents"]``), so P_switch can be grouped by M.
-    On multi-goal and bimanual tasks a frame counts as aliased up to the policy's drift
-    around the expert's waiting pose (``toy_env.WAIT_ALIAS_RADIUS``)."""
+    The envs mark the windows for a learned policy (``closed_loop_windows``): on multi-goal
+    and bimanual tasks the wait up to the policy's drift around the expert's pose
+    (``toy_env.WAIT_ALIAS_RADIUS``), on multi-goal tasks only after the cue."""
     if not seeds:
         return []
     spec = toy_env.TASKS[toy_env.resolve_task(task_id)]
@@ -141,7 +142,7 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     eps = []
     for seed in seeds:
         env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None, render_size=render_size,
-                               cue_lag=cue_lag, wait_alias_radius=toy_env.WAIT_ALIAS_RADIUS)
+                               cue_lag=cue_lag, closed_loop_windows=True)
         obs, info = env.reset(seed=seed)
         eps.append({"env": env, "obs": obs, "info": info, "rollout": policy.new_rollout(),
                     "prev": None,  # (chunk, samples, t) of the previous decision, if it was in a window

@@ -89,11 +89,11 @@ REST_TOL = PLACE_HALF  # a released object rests on a place if its centre lies o
 DWELL_STEPS = 8  # CookAndReturn: steps the item must rest on the skillet
 CENTRE_RADIUS = 0.4 * MAX_SPEED  # OppositeGrid: 4-way alias here (carries hit the centre exactly)
 # Multi-goal and bimanual tasks, closed-loop evaluation of a learned policy (``make_env(...,
-# wait_alias_radius=WAIT_ALIAS_RADIUS)``): a frame counts as aliased while the scene is within
-# half a control step of the pose the expert waits in. The expert sits there exactly (its
-# frames are the same for every intent, and its demos mark only those), but a learned policy
-# drifts a little while it waits; any first step out of the pose moves MAX_SPEED, so a gripper
-# nearer than half a step is nearer the pose than to any intent's first step.
+# closed_loop_windows=True)``): a frame counts as aliased while the scene is within half a
+# control step of the pose the expert waits in. The expert sits there exactly (its frames are
+# the same for every intent, and its demos mark only those), but a learned policy drifts a
+# little while it waits; any first step out of the pose moves MAX_SPEED, so a gripper nearer
+# than half a step is nearer the pose than to any intent's first step.
 WAIT_ALIAS_RADIUS = 0.5 * MAX_SPEED
 DEFAULT_IMAGE_SIZE = 48
 CUE_START = 1  # multi-goal tasks: the first frame of the transient cue (frame 0 shows none)
@@ -363,16 +363,19 @@ class AliasedTableEnv(gym.Env):
     grasp_offsets = ((0.0, 0.0),)  # points on the object (its frame) a gripper can hold
 
     def __init__(self, render_mode: str | None = None, image_size: int = DEFAULT_IMAGE_SIZE,
-                 render_size: int = 256, cue_lag: int | None = None, wait_alias_radius: float = AT_TOL):
+                 render_size: int = 256, cue_lag: int | None = None, closed_loop_windows: bool = False):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}; accepted: None or 'rgb_array'")
-        if isinstance(wait_alias_radius, bool) or not isinstance(wait_alias_radius, (int, float)) \
-                or not AT_TOL <= wait_alias_radius <= MAX_SPEED:
-            raise ValueError(f"wait_alias_radius={wait_alias_radius!r}; accepted: a number in "
-                             f"[{AT_TOL}, {MAX_SPEED}] (AT_TOL: the expert's exact waiting pose)")
-        # Multi-goal and bimanual tasks: how near the waiting pose a frame counts as aliased
-        # (info["ambiguous"]); see WAIT_ALIAS_RADIUS.
-        self.wait_alias_radius = float(wait_alias_radius)
+        if not isinstance(closed_loop_windows, bool):
+            raise ValueError(f"closed_loop_windows={closed_loop_windows!r}; accepted: True or False")
+        # What info["ambiguous"] marks. False (the demos): the frames that are the same for
+        # every intent. True (closed-loop evaluation, where ICC-L2 and P_switch are measured):
+        # on multi-goal and bimanual tasks the wait up to a learned policy's drift
+        # (WAIT_ALIAS_RADIUS), and on multi-goal tasks only the wait after the cue (a chunk
+        # planned before the cue and one planned after it differ by what the cue told: that
+        # is not a switch of intent).
+        self.closed_loop_windows = closed_loop_windows
+        self._wait_tol = WAIT_ALIAS_RADIUS if closed_loop_windows else AT_TOL
         for name, value in (("image_size", image_size), ("render_size", render_size)):
             if not isinstance(value, (int, np.integer)) or not 16 <= value <= 1024:
                 raise ValueError(f"{name}={value!r}; accepted: an int in [16, 1024]")
@@ -913,9 +916,10 @@ class _TransientCueEnv(AliasedTableEnv):
 
     def _alias_count(self):
         # Before the cue and after it, while the expert waits, every intent's frame is the same
-        # (before the cue no history can tell either: the cue is still to come); a learned
-        # policy's frames count up to its drift (wait_alias_radius).
-        return self.task.num_intents if self._waiting_pose(self.wait_alias_radius) and not self.cue_visible() else 1
+        # (before the cue no history can tell either: the cue is still to come).
+        if self.closed_loop_windows and not self.cue_over():
+            return 1
+        return self.task.num_intents if self._waiting_pose(self._wait_tol) and not self.cue_visible() else 1
 
     def _phase(self):
         if self.cue_visible():
@@ -1140,7 +1144,7 @@ class _HandoffEnv(AliasedTableEnv):
         return self.handed_over and not self.hold_done and self._waiting_pose()
 
     def _alias_count(self):
-        return 2 if self._waiting_pose(self.wait_alias_radius) else 1
+        return 2 if self._waiting_pose(self._wait_tol) else 1
 
     def _holders(self) -> list[int]:
         return [k for k, j in enumerate(self.joints) if j is not None]

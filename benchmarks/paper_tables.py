@@ -9,7 +9,10 @@ model settings) on one group of tasks (a family, or one task), at one cue lag an
 interval r, for one seed. Jobs shared by tables run once (IntentVLA-mini K = 16 on the
 families at their benchmark lags is a row of the main, window, encoder and component tables).
 Each job has its own run folder under ``--runs`` (runs/paper_tables); a finished one is read
-back, an unfinished one is resumed, so the command continues where it stopped; ``--groups``
+back, an unfinished one is resumed, so the command continues where it stopped. A job that
+other code evaluated (its records' ``code_version``) is left out of the tables and refused;
+after a change of evaluation code only, ``--reevaluate`` scores its stored policies again
+(each record then names the code that trained it, ``trained_by``). ``--groups``
 and ``--rows`` split the jobs over processes, which may share one ``--out`` if they name the
 same ``--tables``, ``--seeds``, ``--runs``, ``--steps`` and ``--episodes`` (such a process
 measures no efficiency: another may be training beside it). After each job every table is

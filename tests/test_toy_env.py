@@ -519,13 +519,13 @@ def test_bimanual_bad_input_is_clear():
 @pytest.mark.parametrize("task_id", MULTI_GOAL + BIMANUAL)
 def test_a_policy_drifting_in_the_wait_counts_as_aliased_only_in_evaluation(task_id):
     """The expert's demos mark only the exact waiting pose; closed-loop evaluation
-    (``wait_alias_radius=WAIT_ALIAS_RADIUS``) also counts a gripper drifted less than half a
-    control step from it, and not one a whole step out."""
+    (``closed_loop_windows=True``) also counts a gripper drifted less than half a control step
+    from it, and not one a whole step out."""
     spec = toy_env.TASKS[task_id]
-    for radius, drifts in ((toy_env.AT_TOL, {0.0: True, 0.02: False}),
-                           (toy_env.WAIT_ALIAS_RADIUS, {0.0: True, 0.02: True, 0.03: True, toy_env.MAX_SPEED: False})):
+    for closed_loop, drifts in ((False, {0.0: True, 0.02: False}),
+                                (True, {0.0: True, 0.02: True, 0.03: True, toy_env.MAX_SPEED: False})):
         for drift, aliased in drifts.items():
-            env = toy_env.make_env(task_id, cue_lag=8, wait_alias_radius=radius).unwrapped
+            env = toy_env.make_env(task_id, cue_lag=8, closed_loop_windows=closed_loop).unwrapped
             env.reset(seed=3)
             while not env._in_hold():  # the expert's wait, after the cue (multi-goal) or the handover
                 env.step(toy_env.expert_action(env))
@@ -534,11 +534,21 @@ def test_a_policy_drifting_in_the_wait_counts_as_aliased_only_in_evaluation(task
             if getattr(env, "holding", False) and env.n_grippers == 1:
                 env.obj.position = tuple(np.array(env.obj.position) + [drift, 0.0])
             info = env._info()
-            assert info["ambiguous"] is aliased, (radius, drift)
+            assert info["ambiguous"] is aliased, (closed_loop, drift)
             assert info["num_intents"] == (spec.num_intents if aliased else 1)
 
 
-def test_wait_alias_radius_outside_its_range_is_refused():
-    for bad in (0.0, 0.5, True, "0.03"):
-        with pytest.raises(ValueError, match=r"wait_alias_radius=.*; accepted: a number in \[0.001, 0.07\]"):
-            toy_env.make_env("PickFlashedBlock", wait_alias_radius=bad)
+@pytest.mark.parametrize("task_id", MULTI_GOAL)
+def test_closed_loop_windows_of_multi_goal_tasks_start_after_the_cue(task_id):
+    """Before the cue every frame is the same (the demos mark it), but a chunk planned there
+    and one planned after the cue differ by what the cue told: evaluation leaves it out."""
+    for closed_loop in (False, True):
+        env = toy_env.make_env(task_id, cue_lag=8, closed_loop_windows=closed_loop)
+        _, info = env.reset(seed=3)
+        assert info["ambiguous"] is not closed_loop
+
+
+def test_closed_loop_windows_must_be_a_bool():
+    for bad in (0, 1, "yes", None):
+        with pytest.raises(ValueError, match=r"closed_loop_windows=.*; accepted: True or False"):
+            toy_env.make_env("PickFlashedBlock", closed_loop_windows=bad)
