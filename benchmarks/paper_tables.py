@@ -566,16 +566,29 @@ def render_icc(records) -> list[str]:
              f"IntentVLA-mini against 4-of-16 raw frames, main table's policies ({seeds_note(select(recs, row='intent'))}); "
              "each cell 4-of-16 → IntentVLA-mini (relative change); the paper's task averages: mean 0.219 → 0.181 "
              "(-17.6%), p90 0.298 → 0.233 (-21.7%), std 0.093 → 0.046.", "",
-             "| task | mean | p90 | std | xy mean | xy p90 |", "| --- | --- | --- | --- | --- | --- |"]
+             "A family or 'all tasks' averages the (seed, task) cells where both rows have decision pairs; "
+             "the last column counts the pairs behind each row's cells.", "",
+             "| task | mean | p90 | std | xy mean | xy p90 | decision pairs |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     keys = ("icc_l2_mean", "icc_l2_p90", "icc_l2_std", "icc_l2_xy_mean", "icc_l2_xy_p90")
     groups = [(short(t), [t]) for t in toy_env.TASKS] + [(f, group_tasks(f)) for f in FAMILY_GROUPS] + [("all tasks", list(toy_env.TASKS))]
+    by_cell = {(r["row"], r["seed"], r["task"]): r for r in recs if r["row"] in ("raw_uniform", "intent")}
+
+    def measured(r):
+        return r is not None and r.get("n_icc_pairs") and all(r.get(k) is not None and math.isfinite(r[k]) for k in keys)
+
     for name, tasks in groups:
+        both = [(seed, task) for (row, seed, task) in by_cell if row == "intent" and task in tasks
+                and measured(by_cell[row, seed, task]) and measured(by_cell.get(("raw_uniform", seed, task)))]
+        if not both:
+            lines.append(f"| {name} | " + " | ".join("-" for _ in keys) + " | 0 / 0 |")
+            continue
         cells = []
         for k in keys:
-            a, b = mean_of(recs, "raw_uniform", k, tasks), mean_of(recs, "intent", k, tasks)
-            cells.append("-" if not (math.isfinite(a) and math.isfinite(b)) else
-                         f"{a:.3f} → {b:.3f} ({100 * (b - a) / a:+.0f}%)" if a else f"{a:.3f} → {b:.3f}")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            a, b = (float(np.mean([by_cell[row, seed, task][k] for seed, task in both])) for row in ("raw_uniform", "intent"))
+            cells.append(f"{a:.3f} → {b:.3f} ({100 * (b - a) / a:+.0f}%)" if a else f"{a:.3f} → {b:.3f}")
+        n = [sum(by_cell[row, seed, task]["n_icc_pairs"] for seed, task in both) for row in ("raw_uniform", "intent")]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {n[0]} / {n[1]} |")
     return lines
 
 

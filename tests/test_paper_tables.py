@@ -77,6 +77,20 @@ def test_jobs_are_shared_between_tables_and_split_by_group_or_row():
     assert len(pt.jobs_to_run({"lag_sweep": pt.TABLES["lag_sweep"]}, [10], rows=["intent"])) == 7  # one per lag
 
 
+def test_icc_families_average_only_the_cells_both_rows_measured():
+    """A family's ICC-L2 compares the rows on the same (seed, task) cells: a task where
+    4-of-16 has no decision pair is left out of both sides, and the pairs are counted."""
+    icc = lambda mean, n: {k: mean for k in ("icc_l2_mean", "icc_l2_p90", "icc_l2_std", "icc_l2_xy_mean",  # noqa: E731
+                                              "icc_l2_xy_p90")} | {"n_icc_pairs": n}
+    nan = icc(float("nan"), 0)
+    recs = [record("raw_uniform", OUT_AND_BACK, 10, 0.5, **icc(0.4, 10)), record("intent", OUT_AND_BACK, 10, 0.5, **icc(0.3, 20)),
+            record("raw_uniform", COOK, 10, 0.5, **nan), record("intent", COOK, 10, 0.5, **icc(2.0, 5))]
+    lines = pt.render_icc(recs)
+    family = next(line for line in lines if line.startswith("| back_and_forth |"))
+    assert family.startswith("| back_and_forth | 0.400 → 0.300 (-25%) |") and family.endswith("| 10 / 20 |")
+    assert next(line for line in lines if line.startswith("| CookAndReturn |")) == "| CookAndReturn | - | - | - | - | - | 0 / 0 |"
+
+
 def test_claims_say_reproduces_or_not_with_the_numbers():
     rows = {"frame": 0.1, "raw_last4": 0.12, "raw_uniform": 0.3, "memory": 0.2, "memory_gphi": 0.25,
             "intent": 0.6, "oracle": 0.7}
