@@ -11,6 +11,7 @@
 import json
 import math
 import os
+import types
 
 import numpy as np
 import pytest
@@ -282,7 +283,9 @@ def test_a_resumed_jobs_time_adds_up_over_its_parts(tmp_path, monkeypatch):
     os.makedirs(folder)
     open(os.path.join(folder, "run.json"), "w").write("{}")
     clock = iter([100.0, 130.0, 200.0, 210.0, 300.0, 305.0])
-    monkeypatch.setattr(pt.time, "time", lambda: next(clock))
+    # paper_tables' own clock only (patching time.time itself would also feed other threads,
+    # such as a notebook kernel's client left by an earlier test).
+    monkeypatch.setattr(pt, "time", types.SimpleNamespace(time=lambda: next(clock)))
     mismatch = {"why": ""}
     monkeypatch.setattr(tt, "run_folder_mismatch", lambda cfg, finished=True: mismatch["why"] if finished is False else "no results")
 
