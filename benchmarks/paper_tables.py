@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import fcntl
+import functools
 import json
 import math
 import os
@@ -183,16 +184,22 @@ def stored_code(cfg: train_toy.TrainConfig) -> str | None:
     return versions.pop() if len(versions) == 1 else "mixed"
 
 
+@functools.cache
+def this_code() -> str:
+    """``train_toy.code_version()`` of the code this process runs, hashed once (it reads every
+    source file, about 0.2 s, and a render asks for every job)."""
+    return train_toy.code_version()
+
+
 def finished(cfg: train_toy.TrainConfig) -> bool:
     """Whether ``cfg.out`` holds a finished run of exactly these settings, evaluated by this code."""
-    return stored_code(cfg) == train_toy.code_version()
+    return stored_code(cfg) == this_code()
 
 
 def outdated(jobs: list[Job], args) -> list[str]:
     """The run folders of ``jobs`` that hold a finished run of their settings evaluated by
     other code: the tables leave them out until they are evaluated again (--reevaluate)."""
-    now = train_toy.code_version()
-    return [job.folder(args.runs) for job in jobs if stored_code(job_config(job, args)) not in (None, now)]
+    return [job.folder(args.runs) for job in jobs if stored_code(job_config(job, args)) not in (None, this_code())]
 
 
 def run_job(job: Job, args) -> bool:
@@ -200,9 +207,10 @@ def run_job(job: Job, args) -> bool:
     (resumed from its checkpoints if it stopped part-way); whether it ran now. Its wall time
     goes into its run folder, so whichever process renders the tables finds it."""
     cfg = job_config(job, args)
-    if finished(cfg):
+    code = stored_code(cfg)
+    if code == this_code():
         return False
-    if stored_code(cfg) is not None:  # trained, evaluated by other code: --reevaluate said so
+    if code is not None:  # trained, evaluated by other code: --reevaluate said so
         reevaluate(cfg)
         return True
     partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
@@ -770,7 +778,7 @@ def main(argv=None) -> None:
     jobs = [] if args.render else jobs_to_run(tables, args.seeds, args.groups, args.rows)
     old = [] if args.reevaluate else outdated(jobs, args)
     if old:
-        ap.error(f"{len(old)} finished jobs were evaluated by other code than this ({train_toy.code_version()}), "
+        ap.error(f"{len(old)} finished jobs were evaluated by other code than this ({this_code()}), "
                  f"e.g. {old[0]}; accepted: --reevaluate (if only evaluation code changed: their policies are "
                  "evaluated again) or another --runs (everything trained again)")
     os.makedirs(args.out, exist_ok=True)
