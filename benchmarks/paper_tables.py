@@ -44,6 +44,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -216,12 +217,36 @@ def run_job(job: Job, args) -> bool:
     partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
     path = os.path.join(cfg.out, JOB_SECONDS_FILE)
     before = read_json(path)["seconds"] if partial and os.path.exists(path) else 0.0
+    policy_dir = os.path.join(cfg.out, ROWS[job.row].variant)
+    kept = [os.path.join(policy_dir, name) for name in ("checkpoint.pt", "model.pt")]
     t0 = time.time()
-    try:  # a resumed job's time adds up over its parts (a part killed outright is not counted)
+    stop = threading.Event()
+    clock = threading.Thread(target=keep_time_at_checkpoints, args=(path, before, t0, kept, stop), daemon=True)
+    clock.start()
+    try:  # a resumed job's time adds up over its parts
         train_toy.run(dataclasses.replace(cfg, resume=partial))
     finally:
+        stop.set()
+        clock.join()
         write_json(path, {"seconds": before + time.time() - t0})
     return True
+
+
+CLOCK_POLL_S = 5.0  # how often a running job's clock looks for a new checkpoint
+
+
+def keep_time_at_checkpoints(path: str, before: float, t0: float, kept: list[str], stop: threading.Event) -> None:
+    """Until ``stop``: each time one of ``kept`` (the files a resume starts from) is written
+    anew, write the job's time up to that write into ``path``. A job killed outright (SIGKILL,
+    the end of a session) then keeps the time of the work its resume will not do again; the
+    steps after its last checkpoint are done again, and counted, by the resumed part."""
+    last = None
+    while not stop.wait(CLOCK_POLL_S):
+        written = [os.path.getmtime(f) for f in kept if os.path.exists(f)]
+        newest = max(written, default=None)
+        if newest is not None and newest > t0 and newest != last:
+            last = newest
+            write_json(path, {"seconds": before + newest - t0})
 
 
 def reevaluate(cfg: train_toy.TrainConfig) -> None:

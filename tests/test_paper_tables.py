@@ -11,6 +11,7 @@
 import json
 import math
 import os
+import time
 import types
 
 import numpy as np
@@ -301,6 +302,33 @@ def test_a_resumed_jobs_time_adds_up_over_its_parts(tmp_path, monkeypatch):
     assert pt.run_job(job, args) and seconds() == 40.0  # resumed: 30 + 10
     mismatch["why"] = "other settings"
     assert pt.run_job(job, args) and seconds() == 5.0
+
+
+def test_a_running_job_keeps_its_time_up_to_each_checkpoint(tmp_path, monkeypatch):
+    """While a job runs, each new checkpoint writes the time up to it, so that a job killed
+    outright keeps what its resume will not redo."""
+    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
+    job = pt.Job("frame", "default", 1, 4, 10)
+    folder = job.folder(str(tmp_path))
+    monkeypatch.setattr(pt, "CLOCK_POLL_S", 0.01)
+    path = os.path.join(folder, pt.JOB_SECONDS_FILE)
+    seen = []
+
+    def training(cfg):
+        time.sleep(0.05)
+        os.makedirs(os.path.join(folder, "frame"), exist_ok=True)
+        open(os.path.join(folder, "frame", "checkpoint.pt"), "w").write("step 500")
+        deadline = time.time() + 5
+        while not os.path.exists(path) and time.time() < deadline:
+            time.sleep(0.01)
+        seen.append(json.load(open(path))["seconds"])
+        time.sleep(0.2)  # the steps after the checkpoint: kept only when the job ends
+        return []
+
+    monkeypatch.setattr(tt, "run", training)
+    assert pt.run_job(job, args)
+    assert 0.04 <= seen[0] < 0.2
+    assert json.load(open(path))["seconds"] >= 0.25
 
 
 # ----------------------------------------------------------------------------- the committed results

@@ -1,0 +1,148 @@
+"""How long the lag-sweep policies really wait at the staging point before they go on.
+
+At cue lag L the expert holds the carried object still at the staging point for L frames, so
+when it decides which way to go the newest frame that tells the intents apart is L frames
+back. Nothing in the task makes a closed-loop policy wait that long. This script traces every
+finished job of the lag-sweep table of one seed on the held-out episodes that evaluation uses
+(one by one, ``failure_traces.traced_episode``) and measures two things per episode:
+
+    dwell   the held frames of the first stretch spent within NEAR of the staging point. It
+            counts a wait made of small steps as well as a still one. The expert's dwell is
+            L + 4: its hold, plus the full-speed steps in and out of the NEAR circle.
+    still   the most frames in a row that show the object held and standing still: the
+            stretch of identical frames that a history has to reach past. One that reaches
+            back R frames sees a frame from before it while still <= R. The expert's is
+            exactly L (checked at every lag).
+
+    python -m benchmarks.hold_traces --seed 10 [--episodes 50] [--runs runs/paper_tables]
+
+It prints one markdown table, row by lag: the median dwell, the median still stretch and the
+success of the traced episodes. The expert's row comes first, traced on the same episodes. It
+writes nothing else.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import intentvla_mini as ivm  # noqa: E402
+import toy_env  # noqa: E402
+from benchmarks import failure_traces, paper_tables  # noqa: E402
+
+STILL_TOL = 0.1 * toy_env.MAX_SPEED  # a step that moves the gripper less than this stands still
+NEAR = 0.2  # "at the staging point" for the dwell: about three full-speed steps around it
+
+
+def still_frames(steps: list[dict]) -> int:
+    """The most frames in a row that show the carried object held and standing still.
+
+    A run of s still steps (held before and after, moved < STILL_TOL) shows s + 1 frames of the
+    same scene (the frame that arrived, then s repeats). An episode without such a step counts
+    1, as cue lag 1 does: the previous frame already differs."""
+    best = run = 0
+    for before, after in zip(steps, steps[1:]):
+        still = (before["holding"] and after["holding"]
+                 and np.linalg.norm(after["agent"] - before["agent"]) < STILL_TOL)
+        run = run + 1 if still else 0
+        best = max(best, run)
+    return best + 1
+
+
+def dwell(steps: list[dict], stage: np.ndarray) -> int:
+    """Held frames of the first stretch spent within NEAR of the staging point ``stage``."""
+    count = 0
+    for s in steps:
+        if s["holding"] and np.linalg.norm(s["agent"] - stage) < NEAR:
+            count += 1
+        elif count:
+            break
+    return count
+
+
+def staging_point(task_id: str, seed: int, cue_lag: int) -> np.ndarray:
+    """The staging point of the episode reset with ``seed`` (fixed by its layout)."""
+    env = toy_env.make_env(task_id, cue_lag=cue_lag)
+    env.reset(seed=seed)
+    return np.array(env.unwrapped.staging_point())
+
+
+def expert_episode(task_id: str, seed: int, cue_lag: int) -> dict:
+    """One expert episode, with the fields ``still_frames`` and ``dwell`` read."""
+    env = toy_env.make_env(task_id, cue_lag=cue_lag)
+    env.reset(seed=seed)
+    u, steps = env.unwrapped, []
+    while True:
+        _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
+        steps.append({"agent": np.array(u.agent.position), "holding": u.holding})
+        if terminated or truncated:
+            return {"steps": steps, "success": bool(info["is_success"])}
+
+
+def summary(eps: list[dict], stages: list[np.ndarray]) -> dict:
+    return {"dwell": float(np.median([dwell(e["steps"], st) for e, st in zip(eps, stages)])),
+            "still": float(np.median([still_frames(e["steps"]) for e in eps])),
+            "success": float(np.mean([e["success"] for e in eps]))}
+
+
+def trace_job(job: paper_tables.Job, args, stages) -> dict | None:
+    """Dwell, still stretch and success of one finished lag-sweep job; None if it has not finished."""
+    cfg = paper_tables.job_config(job, args)
+    if not paper_tables.finished(cfg):
+        return None
+    policy = ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, paper_tables.ROWS[job.row].variant))
+    policy.eval()
+    task_id = toy_env.resolve_task(job.group)
+    seeds = toy_env.episode_seeds(job.seed, args.episodes, split="eval")
+    return summary([failure_traces.traced_episode(policy, task_id, s, job.cue_lag) for s in seeds], stages)
+
+
+def cell(got: dict | None) -> str:
+    return "-" if got is None else f"{got['dwell']:.0f} / {got['still']:.0f} / {got['success']:.2f}"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seed", type=int, default=10, help="the suite seed whose lag-sweep jobs to trace")
+    ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per job (as the suite's)")
+    ap.add_argument("--runs", default="runs/paper_tables", help="the suite's run folders (as paper_tables --runs)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error(f"--episodes={args.episodes}; accepted: an int >= 1")
+    if not 0 <= args.seed < 1000:
+        ap.error(f"--seed={args.seed}; accepted: an int in [0, 1000) (the suite's: 10, 11, 12)")
+    torch.set_num_threads(args.threads)
+    suite = paper_tables.build_parser().parse_args(["--runs", args.runs, "--episodes", str(args.episodes)])
+    table = paper_tables.TABLES["lag_sweep"]
+    task_id = toy_env.resolve_task(table.groups[0])
+    seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
+    print(f"Dwell / still / success on {paper_tables.short(task_id)}, seed {args.seed}, {args.episodes} "
+          f"episodes per job (medians; dwell: held frames within {NEAR} of the staging point; still: "
+          "identical held frames in a row; the row's reach in frames in brackets):\n")
+    print("| row | " + " | ".join(f"lag {lag}" for lag in table.cue_lags) + " |")
+    print("|" + " --- |" * (len(table.cue_lags) + 1))
+    stages = {lag: [staging_point(task_id, s, lag) for s in seeds] for lag in table.cue_lags}
+    expert = {lag: summary([expert_episode(task_id, s, lag) for s in seeds], stages[lag]) for lag in table.cue_lags}
+    wrong = [lag for lag, got in expert.items() if got["still"] != lag]
+    if wrong:
+        raise RuntimeError(f"the expert's still stretch differs from the cue lag at lags {wrong}: "
+                           "the measure no longer counts what the task holds")
+    print("| expert | " + " | ".join(cell(expert[lag]) for lag in table.cue_lags) + " |", flush=True)
+    for row in table.rows:
+        jobs = [paper_tables.Job(row, table.groups[0], lag, table.replans[0], args.seed) for lag in table.cue_lags]
+        model = paper_tables.job_config(jobs[0], suite).model
+        window = dataclasses.replace(model, variant=paper_tables.ROWS[row].variant).variant_window()
+        reach = 0 if window is None else int(-window.offsets().min())
+        print(f"| {paper_tables.ROWS[row].label} ({reach}) | "
+              + " | ".join(cell(trace_job(job, suite, stages[job.cue_lag])) for job in jobs) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

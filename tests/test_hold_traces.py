@@ -1,0 +1,43 @@
+"""Tests of benchmarks/hold_traces.py: what its two measures count, on made-up steps and on the
+expert (whose hold is the cue lag), and its refusal of bad input."""
+import numpy as np
+import pytest
+
+import toy_env
+from benchmarks import hold_traces as ht
+
+
+def steps_of(positions, holding=True):
+    return [{"agent": np.array(p, float), "holding": holding} for p in positions]
+
+
+def test_still_frames_counts_the_identical_held_frames_in_a_row():
+    moving = [(0.07 * i, 0.0) for i in range(5)]
+    held = moving + [moving[-1]] * 3 + [(0.5, 0.07 * i) for i in range(1, 3)]
+    assert ht.still_frames(steps_of(held)) == 4  # the frame that arrived and 3 repeats
+    assert ht.still_frames(steps_of(moving)) == 1
+    assert ht.still_frames(steps_of([(0, 0)] * 6, holding=False)) == 1  # not carrying: no hold
+
+
+def test_dwell_counts_the_first_held_stretch_near_the_staging_point_with_small_steps_too():
+    stage = np.zeros(2)
+    hover = [(0.01 * (i % 2), 0.0) for i in range(7)]  # small steps, never still
+    steps = steps_of([(1.0, 0.0), (0.15, 0.0)] + hover + [(0.5, 0.0), (0.1, 0.0)])
+    assert ht.dwell(steps, stage) == 8  # the stretch ends at the first frame outside NEAR
+    assert ht.still_frames(steps) == 1
+
+
+@pytest.mark.parametrize("lag", [1, 8])
+def test_the_experts_still_stretch_is_the_cue_lag_and_its_dwell_adds_the_way_in_and_out(lag):
+    task = toy_env.resolve_task("MoveBlockToOtherGrid")
+    seed = toy_env.episode_seeds(10, 1, split="eval")[0]
+    ep = ht.expert_episode(task, seed, lag)
+    assert ep["success"]
+    assert ht.still_frames(ep["steps"]) == lag
+    assert ht.dwell(ep["steps"], ht.staging_point(task, seed, lag)) == lag + 4
+
+
+def test_bad_episode_count_is_refused_with_what_is_accepted(capsys):
+    with pytest.raises(SystemExit):
+        ht.main(["--episodes", "0"])
+    assert "--episodes=0; accepted: an int >= 1" in capsys.readouterr().err
