@@ -3,16 +3,18 @@
 At cue lag L the expert holds the carried object still at the staging point for L frames, so
 when it decides which way to go the newest frame that tells the intents apart is L frames
 back. Nothing in the task makes a closed-loop policy wait that long. This script traces every
-finished job of the lag-sweep table of one seed on the held-out episodes that evaluation uses
-(one by one, ``failure_traces.traced_episode``) and measures two things per episode:
+finished job of the lag-sweep table of one seed on the held-out layouts that evaluation uses,
+rolled out one by one (``failure_traces.traced_episode``: its success can differ a little from
+the table's, whose episodes run as a batch), and measures two things per episode:
 
     dwell   the held frames of the first stretch spent within NEAR of the staging point. It
             counts a wait made of small steps as well as a still one. The expert's dwell is
             L + 4: its hold, plus the full-speed steps in and out of the NEAR circle.
-    still   the most frames in a row that show the object held and standing still: the
-            stretch of identical frames that a history has to reach past. One that reaches
-            back R frames sees a frame from before it while still <= R. The expert's is
-            exactly L (checked at every lag).
+    still   the most frames in a row that show the object held and (nearly) standing still,
+            each within STILL_TOL of the stretch's first: the stretch of alike frames that a
+            history has to reach past. The expert's frames there are identical, and a history
+            that reaches back R frames sees one from before them while still <= R. The
+            expert's count is exactly L (checked at every lag).
 
     python -m benchmarks.hold_traces --seed 10 [--episodes 50] [--runs runs/paper_tables]
 
@@ -35,23 +37,24 @@ import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
 from benchmarks import failure_traces, paper_tables  # noqa: E402
 
-STILL_TOL = 0.1 * toy_env.MAX_SPEED  # a step that moves the gripper less than this stands still
+STILL_TOL = 0.1 * toy_env.MAX_SPEED  # a frame this close to its stretch's first counts as standing still
 NEAR = 0.2  # "at the staging point" for the dwell: about three full-speed steps around it
 
 
 def still_frames(steps: list[dict]) -> int:
     """The most frames in a row that show the carried object held and standing still.
 
-    A run of s still steps (held before and after, moved < STILL_TOL) shows s + 1 frames of the
-    same scene (the frame that arrived, then s repeats). An episode without such a step counts
-    1, as cue lag 1 does: the previous frame already differs."""
-    best = run = 0
-    for before, after in zip(steps, steps[1:]):
-        still = (before["holding"] and after["holding"]
-                 and np.linalg.norm(after["agent"] - before["agent"]) < STILL_TOL)
-        run = run + 1 if still else 0
-        best = max(best, run)
-    return best + 1
+    A stretch starts at a held frame (the one that arrived) and goes on while the next frames
+    are held and within STILL_TOL of that first one (so a slow drift ends it). An episode
+    without such a stretch counts 1, as cue lag 1 does: the previous frame already differs."""
+    best, anchor, run = 1, None, 0
+    for s in steps:
+        if anchor is not None and s["holding"] and np.linalg.norm(s["agent"] - anchor) < STILL_TOL:
+            run += 1
+            best = max(best, run)
+        else:
+            anchor, run = (s["agent"], 1) if s["holding"] else (None, 0)
+    return best
 
 
 def dwell(steps: list[dict], stage: np.ndarray) -> int:
@@ -90,15 +93,15 @@ def summary(eps: list[dict], stages: list[np.ndarray]) -> dict:
             "success": float(np.mean([e["success"] for e in eps]))}
 
 
-def trace_job(job: paper_tables.Job, args, stages) -> dict | None:
+def trace_job(job: paper_tables.Job, suite, stages: list, episodes: int) -> dict | None:
     """Dwell, still stretch and success of one finished lag-sweep job; None if it has not finished."""
-    cfg = paper_tables.job_config(job, args)
+    cfg = paper_tables.job_config(job, suite)
     if not paper_tables.finished(cfg):
         return None
     policy = ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, paper_tables.ROWS[job.row].variant))
     policy.eval()
     task_id = toy_env.resolve_task(job.group)
-    seeds = toy_env.episode_seeds(job.seed, args.episodes, split="eval")
+    seeds = toy_env.episode_seeds(job.seed, episodes, split="eval")
     return summary([failure_traces.traced_episode(policy, task_id, s, job.cue_lag) for s in seeds], stages)
 
 
@@ -118,31 +121,39 @@ def main(argv=None) -> None:
         ap.error(f"--episodes={args.episodes}; accepted: an int >= 1")
     if not 0 <= args.seed < 1000:
         ap.error(f"--seed={args.seed}; accepted: an int in [0, 1000) (the suite's: 10, 11, 12)")
+    if args.threads < 1:
+        ap.error(f"--threads={args.threads}; accepted: an int >= 1")
     torch.set_num_threads(args.threads)
-    suite = paper_tables.build_parser().parse_args(["--runs", args.runs, "--episodes", str(args.episodes)])
+    suite = paper_tables.build_parser().parse_args(["--runs", args.runs])  # the suite's own settings
     table = paper_tables.TABLES["lag_sweep"]
     task_id = toy_env.resolve_task(table.groups[0])
     seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
-    print(f"Dwell / still / success on {paper_tables.short(task_id)}, seed {args.seed}, {args.episodes} "
-          f"episodes per job (medians; dwell: held frames within {NEAR} of the staging point; still: "
-          "identical held frames in a row; the row's reach in frames in brackets):\n")
-    print("| row | " + " | ".join(f"lag {lag}" for lag in table.cue_lags) + " |")
-    print("|" + " --- |" * (len(table.cue_lags) + 1))
     stages = {lag: [staging_point(task_id, s, lag) for s in seeds] for lag in table.cue_lags}
     expert = {lag: summary([expert_episode(task_id, s, lag) for s in seeds], stages[lag]) for lag in table.cue_lags}
     wrong = [lag for lag, got in expert.items() if got["still"] != lag]
     if wrong:
         raise RuntimeError(f"the expert's still stretch differs from the cue lag at lags {wrong}: "
                            "the measure no longer counts what the task holds")
+    jobs = paper_tables.jobs_of(table, [args.seed])
+    if not any(paper_tables.finished(paper_tables.job_config(job, suite)) for job in jobs):
+        outdated = paper_tables.outdated(jobs, suite)
+        ap.error(f"no lag-sweep job of seed {args.seed} under --runs={args.runs} has finished with this code"
+                 + (f" ({len(outdated)} were evaluated by other code: rerun paper_tables with --reevaluate)"
+                    if outdated else "; accepted: the run folders of `python -m benchmarks.paper_tables "
+                                     f"--tables lag_sweep --seeds {args.seed}`"))
+    print(f"Dwell / still / success on {paper_tables.short(task_id)}, seed {args.seed}, {args.episodes} "
+          f"episodes per job (medians; dwell: held frames within {NEAR} of the staging point; still: "
+          "held frames in a row that stand still; the row's reach in frames in brackets):\n")
+    print("| row | " + " | ".join(f"lag {lag}" for lag in table.cue_lags) + " |")
+    print("|" + " --- |" * (len(table.cue_lags) + 1))
     print("| expert | " + " | ".join(cell(expert[lag]) for lag in table.cue_lags) + " |", flush=True)
     for row in table.rows:
-        jobs = [paper_tables.Job(row, table.groups[0], lag, table.replans[0], args.seed) for lag in table.cue_lags]
-        model = paper_tables.job_config(jobs[0], suite).model
+        row_jobs = [paper_tables.Job(row, table.groups[0], lag, table.replans[0], args.seed) for lag in table.cue_lags]
+        model = paper_tables.job_config(row_jobs[0], suite).model
         window = dataclasses.replace(model, variant=paper_tables.ROWS[row].variant).variant_window()
-        reach = 0 if window is None else int(-window.offsets().min())
+        reach = 0 if window is None else window.max_back
         print(f"| {paper_tables.ROWS[row].label} ({reach}) | "
-              + " | ".join(cell(trace_job(job, suite, stages[job.cue_lag])) for job in jobs) + " |", flush=True)
-
+              + " | ".join(cell(trace_job(job, suite, stages[job.cue_lag], args.episodes)) for job in row_jobs) + " |", flush=True)
 
 if __name__ == "__main__":
     main()

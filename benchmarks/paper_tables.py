@@ -239,7 +239,9 @@ def keep_time_at_checkpoints(path: str, before: float, t0: float, kept: list[str
     """Until ``stop``: each time one of ``kept`` (the files a resume starts from) is written
     anew, write the job's time up to that write into ``path``. A job killed outright (SIGKILL,
     the end of a session) then keeps the time of the work its resume will not do again; the
-    steps after its last checkpoint are done again, and counted, by the resumed part."""
+    steps after its last checkpoint are done again, and counted, by the resumed part. (A kill
+    within CLOCK_POLL_S of a checkpoint loses that checkpoint's time; the file's time stamp is
+    read against this process's clock, one machine's.)"""
     last = None
     while not stop.wait(CLOCK_POLL_S):
         written = [os.path.getmtime(f) for f in kept if os.path.exists(f)]

@@ -17,6 +17,8 @@ def test_still_frames_counts_the_identical_held_frames_in_a_row():
     assert ht.still_frames(steps_of(held)) == 4  # the frame that arrived and 3 repeats
     assert ht.still_frames(steps_of(moving)) == 1
     assert ht.still_frames(steps_of([(0, 0)] * 6, holding=False)) == 1  # not carrying: no hold
+    drift = [(0.005 * i, 0.0) for i in range(8)]  # each step under STILL_TOL, the drift is not
+    assert ht.still_frames(steps_of(drift)) == 2
 
 
 def test_dwell_counts_the_first_held_stretch_near_the_staging_point_with_small_steps_too():
@@ -37,7 +39,18 @@ def test_the_experts_still_stretch_is_the_cue_lag_and_its_dwell_adds_the_way_in_
     assert ht.dwell(ep["steps"], ht.staging_point(task, seed, lag)) == lag + 4
 
 
-def test_bad_episode_count_is_refused_with_what_is_accepted(capsys):
+@pytest.mark.parametrize("argv, message", [
+    (["--episodes", "0"], "--episodes=0; accepted: an int >= 1"),
+    (["--threads", "0"], "--threads=0; accepted: an int >= 1"),
+    (["--seed", "1000"], "--seed=1000; accepted: an int in [0, 1000)"),
+])
+def test_bad_input_is_refused_with_what_is_accepted(capsys, argv, message):
     with pytest.raises(SystemExit):
-        ht.main(["--episodes", "0"])
-    assert "--episodes=0; accepted: an int >= 1" in capsys.readouterr().err
+        ht.main(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_a_runs_folder_without_finished_jobs_is_refused(capsys, tmp_path):
+    with pytest.raises(SystemExit):
+        ht.main(["--runs", str(tmp_path), "--episodes", "1"])
+    assert f"no lag-sweep job of seed 10 under --runs={tmp_path} has finished" in capsys.readouterr().err

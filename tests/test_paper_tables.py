@@ -312,23 +312,27 @@ def test_a_running_job_keeps_its_time_up_to_each_checkpoint(tmp_path, monkeypatc
     folder = job.folder(str(tmp_path))
     monkeypatch.setattr(pt, "CLOCK_POLL_S", 0.01)
     path = os.path.join(folder, pt.JOB_SECONDS_FILE)
-    seen = []
+    seen, times = [], {}
+    checkpoint = os.path.join(folder, "frame", "checkpoint.pt")
 
     def training(cfg):
-        time.sleep(0.05)
-        os.makedirs(os.path.join(folder, "frame"), exist_ok=True)
-        open(os.path.join(folder, "frame", "checkpoint.pt"), "w").write("step 500")
+        times["entered"] = time.time()  # the job's clock started between "start" and now
+        os.makedirs(os.path.dirname(checkpoint), exist_ok=True)
+        open(checkpoint, "w").write("step 500")
         deadline = time.time() + 5
         while not os.path.exists(path) and time.time() < deadline:
             time.sleep(0.01)
+        assert os.path.exists(path), "no time was written after the checkpoint"
         seen.append(json.load(open(path))["seconds"])
         time.sleep(0.2)  # the steps after the checkpoint: kept only when the job ends
         return []
 
     monkeypatch.setattr(tt, "run", training)
+    times["start"] = time.time()
     assert pt.run_job(job, args)
-    assert 0.04 <= seen[0] < 0.2
-    assert json.load(open(path))["seconds"] >= 0.25
+    written = os.path.getmtime(checkpoint)
+    assert written - times["entered"] - 1e-3 <= seen[0] <= written - times["start"] + 1e-3  # up to the checkpoint
+    assert json.load(open(path))["seconds"] >= seen[0] + 0.2
 
 
 # ----------------------------------------------------------------------------- the committed results
