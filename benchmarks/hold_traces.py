@@ -19,8 +19,9 @@ the table's, whose episodes run as a batch), and measures two things per episode
     python -m benchmarks.hold_traces --seed 10 [--episodes 50] [--runs runs/paper_tables]
 
 It prints one markdown table, row by lag: the median dwell, the median still stretch and the
-success of the traced episodes. The expert's row comes first, traced on the same episodes. It
-writes nothing else.
+success of the traced episodes. The expert's row comes first, traced on the same episodes. The
+table also goes, under the command that made it, to ``--out`` (results/paper_tables/
+hold_traces_seed<seed>.md by default). It writes nothing else.
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
 from benchmarks import failure_traces, paper_tables  # noqa: E402
+from run_utils import atomic_write  # noqa: E402
 
 STILL_TOL = 0.1 * toy_env.MAX_SPEED  # a frame this close to its stretch's first counts as standing still
 NEAR = 0.2  # "at the staging point" for the dwell: about three full-speed steps around it
@@ -116,6 +118,8 @@ def main(argv=None) -> None:
     ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per job (as the suite's)")
     ap.add_argument("--runs", default="runs/paper_tables", help="the suite's run folders (as paper_tables --runs)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--out", default=None,
+                    help="markdown file for the table (default: results/paper_tables/hold_traces_seed<seed>.md)")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error(f"--episodes={args.episodes}; accepted: an int >= 1")
@@ -141,19 +145,27 @@ def main(argv=None) -> None:
                  + (f" ({len(outdated)} were evaluated by other code: rerun paper_tables with --reevaluate)"
                     if outdated else "; accepted: the run folders of `python -m benchmarks.paper_tables "
                                      f"--tables lag_sweep --seeds {args.seed}`"))
-    print(f"Dwell / still / success on {paper_tables.short(task_id)}, seed {args.seed}, {args.episodes} "
-          f"episodes per job (medians; dwell: held frames within {NEAR} of the staging point; still: "
-          "held frames in a row that stand still; the row's reach in frames in brackets):\n")
-    print("| row | " + " | ".join(f"lag {lag}" for lag in table.cue_lags) + " |")
-    print("|" + " --- |" * (len(table.cue_lags) + 1))
-    print("| expert | " + " | ".join(cell(expert[lag]) for lag in table.cue_lags) + " |", flush=True)
+    lines = [f"Dwell / still / success on {paper_tables.short(task_id)}, seed {args.seed}, {args.episodes} "
+             f"episodes per job (medians; dwell: held frames within {NEAR} of the staging point; still: "
+             "held frames in a row that stand still; the row's reach in frames in brackets):", "",
+             "| row | " + " | ".join(f"lag {lag}" for lag in table.cue_lags) + " |",
+             "|" + " --- |" * (len(table.cue_lags) + 1),
+             "| expert | " + " | ".join(cell(expert[lag]) for lag in table.cue_lags) + " |"]
+    print("\n".join(lines), flush=True)
     for row in table.rows:
         row_jobs = [paper_tables.Job(row, table.groups[0], lag, table.replans[0], args.seed) for lag in table.cue_lags]
         model = paper_tables.job_config(row_jobs[0], suite).model
         window = dataclasses.replace(model, variant=paper_tables.ROWS[row].variant).variant_window()
         reach = 0 if window is None else window.max_back
-        print(f"| {paper_tables.ROWS[row].label} ({reach}) | "
-              + " | ".join(cell(trace_job(job, suite, stages[job.cue_lag], args.episodes)) for job in row_jobs) + " |", flush=True)
+        lines.append(f"| {paper_tables.ROWS[row].label} ({reach}) | "
+                     + " | ".join(cell(trace_job(job, suite, stages[job.cue_lag], args.episodes)) for job in row_jobs) + " |")
+        print(lines[-1], flush=True)
+    out = args.out or os.path.join(paper_tables.ROOT, "results", "paper_tables", f"hold_traces_seed{args.seed}.md")
+    command = " ".join(["python -m benchmarks.hold_traces"] + (argv if argv is not None else sys.argv[1:]))
+    text = "\n".join([f"`{command}`", ""] + lines) + "\n"
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    atomic_write(out, lambda f: f.write(text.encode()))
+    print(f"wrote {out}")
 
 if __name__ == "__main__":
     main()
