@@ -112,6 +112,11 @@ class RunLock:
         except (OSError, ValueError, IndexError):
             return None
 
+    def busy(self) -> int | None:
+        """The pid of another live process that holds this folder's lock now; None if none does."""
+        owner = self._owner()
+        return owner if owner is not None and owner != os.getpid() and _alive(owner) else None
+
     def acquire(self) -> "RunLock":
         os.makedirs(self.folder, exist_ok=True)
         for _ in range(3):

@@ -53,7 +53,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import toy_env  # noqa: E402
 import train_toy  # noqa: E402
-from run_utils import atomic_write, read_json, write_json  # noqa: E402
+from run_utils import RunLock, atomic_write, read_json, write_json  # noqa: E402
 
 # Seeds 0-4 served to develop the default job and its recipe, 5-9 to report its README table:
 # the suite runs on seeds nobody tuned anything on.
@@ -204,12 +204,17 @@ def outdated(jobs: list[Job], args) -> list[str]:
 
 
 def run_job(job: Job, args) -> bool:
-    """Train and evaluate one job unless its folder already holds this job's finished run
-    (resumed from its checkpoints if it stopped part-way); whether it ran now. Its wall time
+    """Train and evaluate one job unless its folder already holds this job's finished run or
+    another process is running it now (two processes whose tables share the job); resumed from
+    its checkpoints if it stopped part-way. Returns whether it ran now. Its wall time
     goes into its run folder, so whichever process renders the tables finds it."""
     cfg = job_config(job, args)
     code = stored_code(cfg)
     if code == this_code():
+        return False
+    owner = RunLock(cfg.out).busy()
+    if owner is not None:  # tables share jobs: another suite process is running this one
+        print(f"skipped: {cfg.out} is in use by process {owner}; it is left to that run", flush=True)
         return False
     if code is not None:  # trained, evaluated by other code: --reevaluate said so
         reevaluate(cfg)
@@ -758,7 +763,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS,
                     help="run only the jobs on these families (e.g. one process per family group on a "
                          "machine with spare cores; processes may share one --out if they name the same --tables, "
-                         "--seeds, --runs, --steps and --episodes)")
+                         "--seeds, --runs, --steps and --episodes; a job that another process is running, e.g. one "
+                         "two tables share, is left to it)")
     ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
                     help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows, or split a "
                          "one-task table such as lag_sweep over processes)")

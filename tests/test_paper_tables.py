@@ -304,6 +304,20 @@ def test_a_resumed_jobs_time_adds_up_over_its_parts(tmp_path, monkeypatch):
     assert pt.run_job(job, args) and seconds() == 5.0
 
 
+def test_a_job_another_process_is_running_is_skipped_and_its_time_left_alone(tmp_path, monkeypatch, capsys):
+    """Tables share jobs (lag 1 and replan share r = 4): a second process reaching a job that
+    the first is running leaves it, instead of failing on the folder's lock."""
+    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
+    job = pt.Job("intent", "default", 1, 4, 12)
+    folder = job.folder(str(tmp_path))
+    os.makedirs(folder)
+    open(os.path.join(folder, ".lock"), "w").write(f"{os.getppid()}\n")  # a live process, not this one
+    monkeypatch.setattr(tt, "run", lambda cfg: pytest.fail("the job was run twice"))
+    assert not pt.run_job(job, args)
+    assert f"is in use by process {os.getppid()}" in capsys.readouterr().out
+    assert not os.path.exists(os.path.join(folder, pt.JOB_SECONDS_FILE))
+
+
 def test_a_running_job_keeps_its_time_up_to_each_checkpoint(tmp_path, monkeypatch):
     """While a job runs, each new checkpoint writes the time up to it, so that a job killed
     outright keeps what its resume will not redo."""

@@ -55,9 +55,14 @@ def test_a_second_run_into_a_locked_folder_is_refused_and_a_stale_lock_taken_ove
     assert not (folder / run_utils.LOCK_FILE).exists()  # released on exit
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (folder / run_utils.LOCK_FILE).write_text(dead.stdout.strip())  # a killed run's lock
+    assert run_utils.RunLock(str(folder)).busy() is None  # its owner is gone
+    (folder / run_utils.LOCK_FILE).write_text(str(os.getppid()))
+    assert run_utils.RunLock(str(folder)).busy() == os.getppid()  # another live process holds it
+    (folder / run_utils.LOCK_FILE).write_text(dead.stdout.strip())
     with pytest.warns(UserWarning, match="stale lock"):
         with run_utils.RunLock(str(folder)):
             assert (folder / run_utils.LOCK_FILE).read_text().strip() == str(os.getpid())
+            assert run_utils.RunLock(str(folder)).busy() is None  # this process's own lock
 
 
 def test_the_job_refuses_a_folder_another_run_holds_before_any_work(tmp_path, monkeypatch):
