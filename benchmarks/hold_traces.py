@@ -70,9 +70,9 @@ def dwell(steps: list[dict], stage: np.ndarray) -> int:
     return count
 
 
-def staging_point(task_id: str, seed: int, cue_lag: int) -> np.ndarray:
-    """The staging point of the episode reset with ``seed`` (fixed by its layout)."""
-    env = toy_env.make_env(task_id, cue_lag=cue_lag)
+def staging_point(task_id: str, seed: int) -> np.ndarray:
+    """The staging point of the episodes reset with ``seed``: fixed by the layout, whatever the cue lag."""
+    env = toy_env.make_env(task_id)
     env.reset(seed=seed)
     return np.array(env.unwrapped.staging_point())
 
@@ -132,8 +132,8 @@ def main(argv=None) -> None:
     table = paper_tables.TABLES["lag_sweep"]
     task_id = toy_env.resolve_task(table.groups[0])
     seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
-    stages = {lag: [staging_point(task_id, s, lag) for s in seeds] for lag in table.cue_lags}
-    expert = {lag: summary([expert_episode(task_id, s, lag) for s in seeds], stages[lag]) for lag in table.cue_lags}
+    stages = [staging_point(task_id, s) for s in seeds]
+    expert = {lag: summary([expert_episode(task_id, s, lag) for s in seeds], stages) for lag in table.cue_lags}
     wrong = [lag for lag, got in expert.items() if got["still"] != lag]
     if wrong:
         raise RuntimeError(f"the expert's still stretch differs from the cue lag at lags {wrong}: "
@@ -158,7 +158,7 @@ def main(argv=None) -> None:
         window = dataclasses.replace(model, variant=paper_tables.ROWS[row].variant).variant_window()
         reach = 0 if window is None else window.max_back
         lines.append(f"| {paper_tables.ROWS[row].label} ({reach}) | "
-                     + " | ".join(cell(trace_job(job, suite, stages[job.cue_lag], args.episodes)) for job in row_jobs) + " |")
+                     + " | ".join(cell(trace_job(job, suite, stages, args.episodes)) for job in row_jobs) + " |")
         print(lines[-1], flush=True)
     out = args.out or os.path.join(paper_tables.ROOT, "results", "paper_tables", f"hold_traces_seed{args.seed}.md")
     command = " ".join(["python -m benchmarks.hold_traces"] + (argv if argv is not None else sys.argv[1:]))
@@ -166,6 +166,7 @@ def main(argv=None) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     atomic_write(out, lambda f: f.write(text.encode()))
     print(f"wrote {out}")
+
 
 if __name__ == "__main__":
     main()

@@ -36,7 +36,7 @@ def test_the_experts_still_stretch_is_the_cue_lag_and_its_dwell_adds_the_way_in_
     ep = ht.expert_episode(task, seed, lag)
     assert ep["success"]
     assert ht.still_frames(ep["steps"]) == lag
-    assert ht.dwell(ep["steps"], ht.staging_point(task, seed, lag)) == lag + 4
+    assert ht.dwell(ep["steps"], ht.staging_point(task, seed)) == lag + 4
 
 
 @pytest.mark.parametrize("argv, message", [
