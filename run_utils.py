@@ -112,10 +112,14 @@ class RunLock:
         except (OSError, ValueError, IndexError):
             return None
 
+    @staticmethod
+    def _another_live(owner: int | None) -> bool:
+        return owner is not None and owner != os.getpid() and _alive(owner)
+
     def busy(self) -> int | None:
         """The pid of another live process that holds this folder's lock now; None if none does."""
         owner = self._owner()
-        return owner if owner is not None and owner != os.getpid() and _alive(owner) else None
+        return owner if self._another_live(owner) else None
 
     def acquire(self) -> "RunLock":
         os.makedirs(self.folder, exist_ok=True)
@@ -125,7 +129,7 @@ class RunLock:
             except FileExistsError:
                 owner = self._owner()
                 ours = owner == os.getpid() and self.path in _HELD_LOCKS
-                if owner is not None and (ours or (owner != os.getpid() and _alive(owner))):
+                if ours or self._another_live(owner):
                     raise ValueError(f"{self.folder} is in use by process {owner} (its lock: {self.path}); "
                                      "accepted: wait for that run to end, or another --out") from None
                 warnings.warn(f"{self.path}: taking over the stale lock of process {owner}, which no "
