@@ -9,7 +9,11 @@ model settings) on one group of tasks (a family, or one task), at one cue lag an
 interval r, for one seed. Jobs shared by tables run once (IntentVLA-mini K = 16 on the
 families at their benchmark lags is a row of the main, window, encoder and component tables).
 Each job has its own run folder under ``--runs`` (runs/paper_tables); a finished one is read
-back, an unfinished one is resumed, so the command continues where it stopped. A job that
+back, an unfinished one is resumed, so the command continues where it stopped. The results
+folder is committed and run folders are not: a job whose records ``<out>/records.json`` holds,
+evaluated by this code with these steps and episodes, is finished too (a fresh clone goes on
+where the last machine stopped), and a command for some tables adds to that file and takes
+nothing out of it. A job that
 other code evaluated (its records' ``code_version``) is left out of the tables and refused;
 after a change of evaluation code only, ``--reevaluate`` scores its stored policies again
 (each record then names the code that trained it, ``trained_by``). ``--groups``
@@ -22,6 +26,7 @@ and each claim line weighs the gaps it rests on against two standard errors (bin
 the spread between seeds where that is larger):
 
     <out>/records.json   one record per seed, row, task (train_toy's record, config left out)
+                         of every finished job, those of other commands' tables and seeds too
     <out>/tables.md      the tables: mean +- sd over seeds per task, per family and overall,
                          and a line per table saying whether the paper's ordering reproduces
     <out>/*.png          the main table's success per family, the lag sweep, P_switch against r
@@ -203,14 +208,38 @@ def outdated(jobs: list[Job], args) -> list[str]:
     return [job.folder(args.runs) for job in jobs if stored_code(job_config(job, args)) not in (None, this_code())]
 
 
+def results_records(out: str) -> dict[Job, list[dict]]:
+    """The records ``<out>/records.json`` holds (those of the finished jobs of every command
+    that wrote there, on whichever machine), by job."""
+    path = os.path.join(out, "records.json")
+    kept: dict[Job, list[dict]] = {}
+    for r in read_json(path) if os.path.exists(path) else []:
+        kept.setdefault(Job(r["row"], r["group"], r["cue_lag"], r["replan"], r["seed"]), []).append(r)
+    return kept
+
+
+def kept_records(job: Job, args) -> list[dict]:
+    """The job's records in the results folder (``args.kept``, read when the command started)
+    if this code evaluated them with the job's steps and episodes; else []."""
+    cfg = job_config(job, args)
+    recs = getattr(args, "kept", {}).get(job, [])
+    same = all(r.get("code_version") == this_code() and r.get("train_steps") == cfg.steps
+               and r.get("n_episodes") == cfg.eval_episodes for r in recs)
+    return recs if same else []
+
+
 def run_job(job: Job, args) -> bool:
-    """Train and evaluate one job unless its folder already holds this job's finished run or
-    another process is running it now (two processes whose tables share the job); resumed from
-    its checkpoints if it stopped part-way. Returns whether it ran now. Its wall time
-    goes into its run folder, so whichever process renders the tables finds it."""
+    """Train and evaluate one job unless its folder already holds this job's finished run, the
+    results folder holds its records (``kept_records``), or another process is running it now
+    (two processes whose tables share the job); resumed from its checkpoints if it stopped
+    part-way. Returns whether it ran now. Its wall time goes into its run folder, so whichever
+    process renders the tables finds it."""
     cfg = job_config(job, args)
     code = stored_code(cfg)
     if code == this_code():
+        return False
+    if code is None and kept_records(job, args):
+        print(f"finished: its records are in {os.path.join(args.out, 'records.json')}", flush=True)
         return False
     owner = RunLock(cfg.out).busy()
     if owner is not None:  # tables share jobs: another suite process is running this one
@@ -268,15 +297,16 @@ def reevaluate(cfg: train_toy.TrainConfig) -> None:
 
 def job_records(job: Job, args) -> list[dict]:
     """The records of one finished job (train_toy's, without the config, plus the job's row,
-    group, cue lag, r and training steps/s); [] while it has not finished with this code."""
+    group, cue lag, r, training steps and steps/s): from its run folder, else from the results
+    folder (``kept_records``); [] while it has not finished with this code."""
     cfg = job_config(job, args)
     if not finished(cfg):
-        return []
+        return [] if stored_code(cfg) is not None else kept_records(job, args)
     out = []
     for r in read_json(os.path.join(cfg.out, train_toy.RESULTS_FILE)):
         rec = {k: v for k, v in r.items() if k != "config"}
         rec.update(row=job.row, group=job.group, cue_lag=job.cue_lag, task_cue_lag=r.get("cue_lag"), replan=job.replan,
-                   train_steps_per_s=_steps_per_s(r))
+                   train_steps=cfg.steps, train_steps_per_s=_steps_per_s(r))
         out.append(rec)
     return out
 
@@ -506,7 +536,8 @@ def render(records: list[dict], efficiency: list[dict] | None, args) -> str:
     timed = [v for v in args.job_seconds.values() if v is not None and math.isfinite(v)]
     wall, untimed = sum(timed) / 60, len(args.job_seconds) - len(timed)
     out = ["# The paper's tables at toy scale", "",
-           f"Rendered by `{args.command}` from the finished jobs under {args.runs}; {seeds_note(records)}; "
+           f"Rendered by `{args.command}` from the finished jobs (their run folders under {args.runs} or their "
+           f"records kept in {args.out}); {seeds_note(records)}; "
            f"{args.steps} steps per policy, "
            f"{args.episodes} evaluation episodes per task, {args.threads or 'all'} torch thread(s) per job; "
            "cells are mean ± sd over seeds of the per-seed values (just the mean where one seed ran). "
@@ -815,6 +846,7 @@ def main(argv=None) -> None:
                  f"e.g. {old[0]}; accepted: --reevaluate (if only evaluation code changed: their policies are "
                  "evaluated again) or another --runs (everything trained again)")
     os.makedirs(args.out, exist_ok=True)
+    args.kept = results_records(args.out)
     seconds_path = os.path.join(args.out, "job_seconds.json")  # every finished job's wall time, kept
     stored = read_json(seconds_path) if os.path.exists(seconds_path) else {}
     efficiency_path = os.path.join(args.out, "efficiency.json")
@@ -844,15 +876,20 @@ def publish(tables: dict, stored: dict, args, efficiency) -> list[str]:
 
 def gather(tables: dict, stored: dict, args) -> list[dict]:
     """The records of every finished job of ``tables`` on the seeds, whichever process ran it
-    (so processes that split the jobs with --groups or --rows may share one --out), and their
-    wall times (into ``args.job_seconds`` and, merged with ``stored``, job_seconds.json)."""
+    (so processes that split the jobs with --groups or --rows may share one --out) or whichever
+    machine (``kept_records``), and their wall times (into ``args.job_seconds`` and, merged with
+    ``stored``, job_seconds.json). records.json gets them and, as they were, the kept records
+    of every other job."""
     records, args.job_seconds = [], {}
-    for job in jobs_to_run(tables, args.seeds):
+    jobs = jobs_to_run(tables, args.seeds)
+    for job in jobs:
         new = job_records(job, args)
         if new:
             records += new
             args.job_seconds[job.folder("")] = stored[job.folder("")] = job_seconds(job, args, stored)
-    write_json(os.path.join(args.out, "records.json"), records)
+    others = set(args.kept) - set(jobs)  # jobs of other tables or seeds: kept as they were
+    write_json(os.path.join(args.out, "records.json"),
+               records + [r for job in args.kept if job in others for r in args.kept[job]])
     write_json(os.path.join(args.out, "job_seconds.json"), stored)
     return records
 

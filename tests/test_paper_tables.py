@@ -11,6 +11,7 @@
 import json
 import math
 import os
+import shutil
 import time
 import types
 
@@ -233,7 +234,11 @@ def test_fast_mode_runs_every_table_and_a_second_call_reads_the_jobs_back(tmp_pa
 
     monkeypatch.setattr(tt, "run", no_training)
     pt.main(["--fast", "--out", out, "--tables", "main", "window", "icc"])
-    assert len(json.load(open(os.path.join(out, "records.json")))) == 9  # 7 main rows + K = 8, 24
+    assert "History window K" in open(os.path.join(out, "tables.md")).read()
+    assert "History encoder" not in open(os.path.join(out, "tables.md")).read()
+    # A command for some tables takes no other table's records out of the results folder.
+    key = lambda r: (r["row"], r["group"], r["cue_lag"], r["replan"], r["task"])  # noqa: E731
+    assert sorted(json.load(open(os.path.join(out, "records.json"))), key=key) == sorted(records, key=key)
     empty = str(tmp_path / "empty")  # --render runs nothing: no finished job there, no record
     pt.main(["--fast", "--render", "--out", empty, "--tables", "main"])
     assert json.load(open(os.path.join(empty, "records.json"))) == []
@@ -246,6 +251,28 @@ def test_fast_mode_runs_every_table_and_a_second_call_reads_the_jobs_back(tmp_pa
     seconds = json.load(open(os.path.join(other, "job_seconds.json")))
     assert len(seconds) == len({(r["row"], r["group"], r["cue_lag"], r["replan"]) for r in records})
     assert all(v > 0 for v in seconds.values())
+
+
+def test_a_fresh_clone_takes_the_finished_jobs_from_the_committed_records(tmp_path, monkeypatch):
+    """Run folders are not committed, the results folder is: with the run folders gone, a job
+    whose records this code evaluated with the same steps and episodes is not run again and
+    renders as before; one whose records came from other steps is run again."""
+    out, runs = str(tmp_path / "tables"), str(tmp_path / "runs")
+    pt.main(["--fast", "--out", out, "--runs", runs, "--tables", "encoder"])
+    records = json.load(open(os.path.join(out, "records.json")))
+    table = open(os.path.join(out, "tables.md")).read()
+    assert {r["train_steps"] for r in records} == {2}
+    shutil.rmtree(runs)
+    trained = []
+    monkeypatch.setattr(tt, "run", lambda cfg: trained.append(cfg.out) or [])
+    pt.main(["--fast", "--out", out, "--runs", runs, "--tables", "encoder"])
+    assert trained == []
+    assert json.load(open(os.path.join(out, "records.json"))) == records
+    assert open(os.path.join(out, "tables.md")).read() == table
+    json.dump([{**r, "train_steps": 3} if r["row"] == "intent_cnn" else r for r in records],
+              open(os.path.join(out, "records.json"), "w"))
+    pt.main(["--fast", "--out", out, "--runs", runs, "--tables", "encoder"])
+    assert [os.path.basename(t) for t in trained] == ["intent_cnn"]
 
 
 def test_jobs_evaluated_by_other_code_are_refused_or_evaluated_again_untrained(tmp_path, monkeypatch):
