@@ -300,8 +300,9 @@ def job_records(job: Job, args) -> list[dict]:
     group, cue lag, r, training steps and steps/s): from its run folder, else from the results
     folder (``kept_records``); [] while it has not finished with this code."""
     cfg = job_config(job, args)
-    if not finished(cfg):
-        return [] if stored_code(cfg) is not None else kept_records(job, args)
+    code = stored_code(cfg)
+    if code != this_code():  # no finished run folder: the results folder's, if any
+        return kept_records(job, args) if code is None else []
     out = []
     for r in read_json(os.path.join(cfg.out, train_toy.RESULTS_FILE)):
         rec = {k: v for k, v in r.items() if k != "config"}
