@@ -428,3 +428,20 @@ def test_one_job_of_the_main_table_reproduces_its_record(tmp_path, monkeypatch):
         stored = next(c for c in committed_records() if c["row"] == "intent" and c["task"] == r["task"]
                       and c["seed"] == 10 and c["cue_lag"] == 0 and c["replan"] == 4)
         assert abs(r["success_rate"] - stored["success_rate"]) <= 0.15, r["task"]
+
+
+def test_readme_per_seed_lag_sweep_lines_are_the_committed_records():
+    """The README's one-seed lag-sweep lines (a seed the table does not average yet) are the
+    committed records' success, row by row and lag by lag."""
+    readme = open(os.path.join(os.path.dirname(RESULTS), "..", "README.md")).read()
+    head = readme.index("**Seed 12, lags 1-20.**")
+    block = readme[head: readme.index("\n\n", readme.index("\n- ", head))]
+    table = pt.TABLES["lag_sweep"]
+    labels = {pt.ROWS[name].label: name for name in table.rows}
+    lines = [line[2:] for line in block.splitlines() if line.startswith("- ")]
+    assert len(lines) == len(table.rows)
+    for line in lines:
+        label, values = line.rsplit(": ", 1)
+        for lag, value in zip(table.cue_lags, values.split(" / ")):
+            rec = pt.select(committed_records(), row=labels[label], group=table.groups[0], cue_lag=lag, seed=12)
+            assert len(rec) == 1 and f"{rec[0]['success_rate']:.2f}" == value, (label, lag)
