@@ -888,9 +888,9 @@ def gather(tables: dict, stored: dict, args) -> list[dict]:
         if new:
             records += new
             args.job_seconds[job.folder("")] = stored[job.folder("")] = job_seconds(job, args, stored)
-    others = set(args.kept) - set(jobs)  # jobs of other tables or seeds: kept as they were
+    named = set(jobs)  # the jobs of other tables or seeds keep their records as they were
     write_json(os.path.join(args.out, "records.json"),
-               records + [r for job in args.kept if job in others for r in args.kept[job]])
+               records + [r for job, recs in args.kept.items() if job not in named for r in recs])
     write_json(os.path.join(args.out, "job_seconds.json"), stored)
     return records
 
