@@ -218,10 +218,10 @@ def results_records(out: str) -> dict[Job, list[dict]]:
     return kept
 
 
-def kept_records(job: Job, args) -> list[dict]:
+def kept_records(job: Job, cfg: train_toy.TrainConfig, args) -> list[dict]:
     """The job's records in the results folder (``args.kept``, read when the command started)
-    if this code evaluated them with the job's steps and episodes; else []."""
-    cfg = job_config(job, args)
+    if this code evaluated them with the job's steps and episodes (``cfg``, the job's
+    ``job_config``); else []."""
     recs = getattr(args, "kept", {}).get(job, [])
     same = all(r.get("code_version") == this_code() and r.get("train_steps") == cfg.steps
                and r.get("n_episodes") == cfg.eval_episodes for r in recs)
@@ -238,7 +238,7 @@ def run_job(job: Job, args) -> bool:
     code = stored_code(cfg)
     if code == this_code():
         return False
-    if code is None and kept_records(job, args):
+    if code is None and kept_records(job, cfg, args):
         print(f"finished: its records are in {os.path.join(args.out, 'records.json')}", flush=True)
         return False
     owner = RunLock(cfg.out).busy()
@@ -302,7 +302,7 @@ def job_records(job: Job, args) -> list[dict]:
     cfg = job_config(job, args)
     code = stored_code(cfg)
     if code != this_code():  # no finished run folder: the results folder's, if any
-        return kept_records(job, args) if code is None else []
+        return kept_records(job, cfg, args) if code is None else []
     out = []
     for r in read_json(os.path.join(cfg.out, train_toy.RESULTS_FILE)):
         rec = {k: v for k, v in r.items() if k != "config"}
