@@ -431,10 +431,10 @@ def test_one_job_of_the_main_table_reproduces_its_record(tmp_path, monkeypatch):
 
 
 def test_readme_per_seed_lag_sweep_lines_are_the_committed_records():
-    """The README's one-seed lag-sweep lines (a seed the table does not average yet) are the
+    """The README's one-seed lag-sweep lines (seed 12, which parts from the others) are the
     committed records' success, row by row and lag by lag."""
     readme = open(os.path.join(os.path.dirname(RESULTS), "..", "README.md")).read()
-    head = readme.index("**Seed 12, lags 1-20.**")
+    head = readme.index("**Seed 12 alone.**")
     block = readme[head: readme.index("\n\n", readme.index("\n- ", head))]
     table = pt.TABLES["lag_sweep"]
     labels = {pt.ROWS[name].label: name for name in table.rows}
@@ -442,6 +442,7 @@ def test_readme_per_seed_lag_sweep_lines_are_the_committed_records():
     assert len(lines) == len(table.rows)
     for line in lines:
         label, values = line.rsplit(": ", 1)
+        assert len(values.split(" / ")) == len(table.cue_lags), label
         for lag, value in zip(table.cue_lags, values.split(" / ")):
             rec = pt.select(committed_records(), row=labels[label], group=table.groups[0], cue_lag=lag, seed=12)
             assert len(rec) == 1 and f"{rec[0]['success_rate']:.2f}" == value, (label, lag)
