@@ -602,6 +602,55 @@ def render_cost_rows() -> list[str]:
             "table."]
 
 
+def reach(row: str) -> int | None:
+    """How many frames back a row's history reaches (its window's ``max_back``): it can see
+    the cue of a cue lag L while L <= reach. None for a row that reads no window."""
+    window = train_toy.ivm.IntentVLAConfig(variant=ROWS[row].variant, **dict(ROWS[row].model)).variant_window()
+    return None if window is None else window.max_back
+
+
+def pooled_side(recs, row: str, lags) -> tuple:
+    """A ``noise`` side of a row over several cue lags: its mean success over them, the
+    episodes behind it, and its per-seed means over them."""
+    sel = [r for r in recs if r["row"] == row and r["cue_lag"] in lags]
+    by_seed: dict[int, list[float]] = {}
+    for r in sel:
+        by_seed.setdefault(r["seed"], []).append(r["success_rate"])
+    return mean_of(sel, row), sum(r["n_episodes"] for r in sel), [float(np.mean(v)) for v in by_seed.values()]
+
+
+def lag_sweep_claims(recs, table: Table) -> list[str]:
+    """The window-coverage law on the lag sweep, a line per history row and one over them all:
+    the row is above frame-only at the lags its window covers (L <= reach) and level with it
+    at the lags past its reach, each side pooled over those lags (``check_relations``)."""
+    lags = list(table.cue_lags)
+    lines, every, verdicts = [], [], {}
+    for row in table.rows:
+        frames_back = reach(row)
+        if frames_back is None:
+            continue
+        covered, past = [lag for lag in lags if lag <= frames_back], [lag for lag in lags if lag > frames_back]
+        relations, numbers = [], []
+        for part, op, words in ((covered, ">", "L <= "), (past, "~", "L > ")):
+            if part:
+                a, b = pooled_side(recs, row, part), pooled_side(recs, "frame", part)
+                relations.append((a, op, b))
+                numbers.append(f"{a[0]:.2f} vs {b[0]:.2f} at {words}{frames_back}")
+        every += relations
+        ok, bands = check_relations(relations)
+        verdicts[row] = ok
+        claim = f"{ROWS[row].label} (reach {frames_back}) above frame-only while it covers the lag, level past it"
+        lines.append("  " + verdict(ok, claim, ", ".join(numbers) + (f"; {bands}" if ok is not None else "")))
+    ok, _ = check_relations(every)
+    counts = [f"{sum(v == want for v in verdicts.values())} of {len(verdicts)} rows {word}"
+              for want, word in ((True, "reproduce"), (NOISE, "within noise"), (False, "do not"))]
+    failing = [ROWS[row].label for row, v in verdicts.items() if v is False]
+    head = verdict(ok, "each window above frame-only while it covers the cue lag and level with it past its reach",
+                   ", ".join(counts) + (f": {', '.join(failing)}" if failing else "")
+                   + "; each against frame-only pooled over the same lags")
+    return [head] + lines
+
+
 def render_lag_sweep(recs, table: Table) -> list[str]:
     group = table.groups[0]
     tasks = group_tasks(group)
@@ -612,7 +661,7 @@ def render_lag_sweep(recs, table: Table) -> list[str]:
     for row in table.rows:
         cells = [cell(per_seed(select(recs, row=row, cue_lag=lag), "success_rate", tasks)) for lag in lags]
         lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
-    return lines + ["", "Figure: `lag_sweep.png`."]
+    return lines + [""] + lag_sweep_claims(recs, table) + ["", "Figure: `lag_sweep.png`."]
 
 
 def render_replan(recs, table: Table) -> list[str]:

@@ -8,6 +8,7 @@
 * The suite's FAST mode runs every table's code path end to end, and a second call reads every
   finished job back instead of training it again.
 """
+import dataclasses
 import json
 import math
 import os
@@ -119,6 +120,23 @@ def test_claims_weigh_each_gap_against_two_binomial_standard_errors():
     assert pt.check_relations(chain) == (pt.NOISE, "noise bands ±0.06, ±0.07")  # 2 sqrt(0.41/400) = 0.064
     assert pt.check_relations([((float("nan"), 0), ">", (0.5, 400))])[0] is None
     assert "**within noise, not resolved**" in pt.verdict(pt.NOISE, "c", "n")
+
+
+def test_lag_sweep_claim_holds_a_window_above_frame_only_while_it_covers_the_lag_and_level_past_it():
+    assert (pt.reach("raw_last4"), pt.reach("raw_uniform"), pt.reach("intent_k8"), pt.reach("intent_k24")) == (4, 16, 8, 24)
+    assert pt.reach("frame") is None
+    table = dataclasses.replace(pt.TABLES["lag_sweep"], rows=("frame", "raw_last4", "intent_k8"), cue_lags=(1, 4, 8, 12))
+    success = {"frame": {1: 0.2, 4: 0.2, 8: 0.2, 12: 0.2},
+               "raw_last4": {1: 0.8, 4: 0.8, 8: 0.2, 12: 0.2},  # falls to frame-only once L > 4
+               "intent_k8": {1: 0.8, 4: 0.8, 8: 0.8, 12: 0.6}}  # stays above it at L = 12 > 8
+    records = [record(row, "IntentVLAMini/MoveBlockToOtherGrid-v0", 10, value, group="MoveBlockToOtherGrid",
+                      cue_lag=lag, n_episodes=400) for row, by_lag in success.items() for lag, value in by_lag.items()]
+    head, last4, k8 = pt.lag_sweep_claims(records, table)
+    assert "**does NOT reproduce**" in head and "1 of 2 rows reproduce" in head and "do not: IntentVLA-mini, K = 8" in head
+    # level past the reach: 0.2 vs 0.2 over 800 episodes each, band 2 sqrt(2 * 0.16 / 800) = 0.04
+    assert "**reproduces**" in last4 and "0.80 vs 0.20 at L <= 4, 0.20 vs 0.20 at L > 4" in last4
+    assert "**does NOT reproduce**" in k8 and "0.80 vs 0.20 at L <= 8, 0.60 vs 0.20 at L > 8" in k8
+    assert all("not measured yet" in line for line in pt.lag_sweep_claims([], table))
 
 
 def test_noise_band_widens_with_the_spread_between_seeds():
