@@ -1,6 +1,7 @@
 """The training step against the machine's limit: FLOPs per step, FLOP/s reached, fraction of peak.
 
-    python benchmarks/bench_flops.py                     # every paper-tables row (about 3-4 min on 2 cores)
+    python benchmarks/bench_flops.py                     # every paper-tables row, the defaults (a few
+                                                         # minutes on 2 idle cores, 15 with other jobs on them)
     python benchmarks/bench_flops.py --rows frame,intent --steps 5 --json
     python benchmarks/bench_flops.py --help              # every flag
 
@@ -45,7 +46,8 @@ it end. Compiled, the flow noise comes from inductor's own random-number generat
 ``torch._inductor.config.fallback_random``), so its loss differs from eager's by far more than
 rounding. ``torch.set_num_interop_threads`` is not varied: it sizes the pool that runs inter-op
 tasks (``torch.jit.fork``), which a step never starts, and it can be set only once per process.
-Timings vary run to run on a shared machine: compare the rows of one run only.
+Timings vary run to run on a shared machine: compare the rows of one run only. The peak and the
+steps are measured at different moments, so under a changing load a row can show more than 100%.
 
 What does not live here: the training loop (train_toy.py), the rows and their configs
 (benchmarks/paper_tables.py), the inference latency (benchmarks/bench_model.py).
