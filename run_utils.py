@@ -93,10 +93,46 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def process_start(pid: int) -> str:
+    """When process ``pid`` started, in clock ticks since boot (``/proc/<pid>/stat``, field 22),
+    or '' where that cannot be read: with the pid it names one process, since a pid is reused
+    once its process ends."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return ""
+
+
+class FileLock:
+    """An exclusive ``flock`` on ``path`` while the block runs, for a file that several processes
+    update (read, merge, write): the system releases it when the holder ends, however it ends.
+
+        with FileLock("results/records.json.lock"):
+            ...   # read what is on disk now, merge, write
+    """
+
+    def __init__(self, path: str):
+        self.path, self._file = path, None
+
+    def __enter__(self) -> "FileLock":
+        import fcntl
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
+        self._file = open(self.path, "a")
+        fcntl.flock(self._file, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self._file.close()  # closing the file releases the lock
+        return False
+
+
 class RunLock:
-    """A run folder is owned by one run at a time: ``<folder>/.lock`` holds the owner's pid
-    while the run lasts and is removed when it ends. A second run into the folder is refused;
-    the lock of a run that was killed (its process is gone) is taken over with a warning.
+    """A run folder is owned by one run at a time: ``<folder>/.lock`` holds the owner's pid and
+    its start time (``process_start``) while the run lasts and is removed when it ends. A
+    second run into the folder is refused; the lock of a run that was killed (no live process
+    has that pid and start time: gone, or its pid reused by another process) is taken over
+    with a warning.
 
         with RunLock("runs/default"):
             ...   # train, evaluate, write results
@@ -105,16 +141,24 @@ class RunLock:
     def __init__(self, folder: str):
         self.folder, self.path = folder, os.path.abspath(os.path.join(folder, LOCK_FILE))
 
-    def _owner(self) -> int | None:
+    def _read(self) -> tuple[int | None, str]:
         try:
             with open(self.path) as f:
-                return int(f.read().split()[0])
+                words = f.read().split()
+            return int(words[0]), (words[1] if len(words) > 1 else "")
         except (OSError, ValueError, IndexError):
-            return None
+            return None, ""
 
-    @staticmethod
-    def _another_live(owner: int | None) -> bool:
-        return owner is not None and owner != os.getpid() and _alive(owner)
+    def _owner(self) -> int | None:
+        return self._read()[0]
+
+    def _another_live(self, owner: int | None) -> bool:
+        """Whether the lock's owner is another process that still runs: its pid is alive and,
+        started when the lock says (a reused pid, or a lock without a start time, names no owner)."""
+        if owner is None or owner == os.getpid() or not _alive(owner):
+            return False
+        started = self._read()[1]
+        return bool(started) and process_start(owner) == started
 
     def busy(self) -> int | None:
         """The pid of another live process that holds this folder's lock now; None if none does."""
@@ -138,7 +182,7 @@ class RunLock:
                     os.remove(self.path)
                 continue
             with os.fdopen(fd, "w") as f:
-                f.write(f"{os.getpid()}\n")
+                f.write(f"{os.getpid()} {process_start(os.getpid())}\n")
             _HELD_LOCKS.add(self.path)
             return self
         raise ValueError(f"{self.path}: could not take the lock; accepted: a folder no other run is using")

@@ -24,6 +24,8 @@ import argparse
 import ast
 import contextlib
 import dataclasses
+import functools
+import hashlib
 import inspect
 import json
 import math
@@ -43,7 +45,7 @@ import intentvla_backbones  # noqa: F401  (registers the full-size encoders by n
 import intentvla_mini as ivm
 import toy_env
 import train_plumbing
-from run_utils import ProgressBar, RunLock, check_writable, code_hash, read_json, seed_everything, write_json
+from run_utils import ProgressBar, RunLock, atomic_write, check_writable, code_hash, read_json, seed_everything, write_json
 from train_plumbing import (Checkpoint, CtrlC, TrainingDiverged, agree_across_ranks, check_finite_step,  # noqa: F401
                             check_ranks_agree, distributed, load_checkpoint, record_mismatch, write_record)
 
@@ -108,7 +110,7 @@ class TrainConfig:
     eval_every: int = 250
     """Steps between held-out loss measurements and checkpoints."""
     eval_episodes: int = 50
-    """Closed-loop evaluation episodes per task and policy."""
+    """Closed-loop evaluation episodes per task and policy (0: train and save the policies only)."""
     history_ablation: str = "none"
     """At evaluation, destroy the history: 'shuffle' permutes the window frames, 'blank'
     replaces them with the current frame (none: keep it)."""
@@ -124,6 +126,9 @@ class TrainConfig:
     """Torch threads (0: all cores)."""
     figures: bool = True
     """Write figures (success bars, loss curves, rollout strips)."""
+    stage_cache: str = ""
+    """Folder where the geometry pretrainings' outputs (q_psi, g_phi) are kept, each under a
+    key of everything it depends on, and shared by every run that has the same key ('': none)."""
     model: ivm.IntentVLAConfig = dataclasses.field(default_factory=toy_model_config)
     """The model's settings (its variant is set per policy); flags named as its fields."""
 
@@ -254,11 +259,12 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 # ----------------------------------------------------------------------------- run identity
+@functools.cache
 def code_version() -> str:
     """Short hash of the code that can change a result (tasks, model, training and its
-    data-parallel plumbing, evaluation;
-    docstrings, comments, figures and command lines left out), stored in every results record:
-    which code made a number, and whether a stored run is still this code's."""
+    data-parallel plumbing, evaluation; docstrings, comments, figures and command lines left
+    out), stored in every results record: which code made a number, and whether a stored run
+    is still this code's. Computed once per process (the files do not change under a run)."""
     parts = ((toy_env, toy_env.PRESENTATION), (ivm, ()), (evaluation, evaluation.PRESENTATION),
              (train_plumbing, ()), (sys.modules[__name__], ("build_parser", "config_from_args", "main")))
     return code_hash([m.__file__ for m, _ in parts], [name for _, skip in parts for name in skip])
@@ -267,7 +273,7 @@ def code_version() -> str:
 def training_fields(cfg: TrainConfig) -> dict:
     """The settings a checkpoint depends on (a resume must use the same ones), as JSON values."""
     skip = {"resume", "eval_only", "out", "threads", "figures", "eval_episodes",
-            "history_ablation", "model_samples"}
+            "history_ablation", "model_samples", "stage_cache"}
     fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
     fields["model"] = {k: v for k, v in fields["model"].items() if k not in ("variant", "device")}
     return json.loads(json.dumps(fields))
@@ -553,25 +559,70 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
     return out
 
 
-_PRETRAINED_CONTEXT: dict[str, tuple[dict, float]] = {}
+_PRETRAINED_CONTEXT: dict[str, tuple[dict, float, str]] = {}
+# Model fields that choose how a row reads the past, not what a pretraining computes: left out of
+# the pretrainings' stage keys so that rows share them (their initial weights are in the key).
+READER_FIELDS = ("variant", "n_action_steps", "raw_k", "raw_span", "memory_entries", "use_intent_token")
 
 
-def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, float]:
-    """q_psi's weights after geometry pretraining and its seconds, computed once per process
-    and run settings and then shared, so frame-only and IntentVLA-mini start from the same
-    perception. Runs on a forked RNG: it does not shift the training's random streams."""
+def _pretraining_settings(config: ivm.IntentVLAConfig, *steps, leave_out=()) -> list:
+    fields = {k: v for k, v in config.to_dict().items() if k not in READER_FIELDS
+              and not any(k.startswith(p) for p in leave_out)}
+    return [*steps, fields]
+
+
+def stage_key(name: str, module: torch.nn.Module, table: dict, columns, settings) -> str:
+    """The key of a pretraining's output: the code that computes it (``code_version``), the
+    module's initial weights, its inputs (``columns`` of the demo table) and its settings. Two
+    runs with equal keys compute the same weights, so one computes them and both use them."""
+    h = hashlib.sha256(json.dumps([name, code_version(), settings], sort_keys=True).encode())
+    for k, v in sorted(module.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    for column in columns:
+        h.update(np.ascontiguousarray(table[column]).tobytes())
+    return h.hexdigest()[:16]
+
+
+def cached_stage(cfg: TrainConfig, name: str, key: str, compute) -> tuple[dict, float]:
+    """``compute()`` -> (state dict, seconds), or what a run with the same key stored under
+    ``cfg.stage_cache`` (written atomically; read without unpickling code)."""
+    if not cfg.stage_cache:
+        return compute()
+    path = os.path.join(cfg.stage_cache, name, f"{key}.pt")
+    if os.path.exists(path):
+        stored = torch.load(path, weights_only=True)
+        return stored["state"], float(stored["seconds"])
+    state, seconds = compute()
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    atomic_write(path, lambda f: torch.save({"state": state, "seconds": seconds}, f))
+    return state, seconds
+
+
+def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, float, str]:
+    """q_psi's weights after geometry pretraining, its seconds and its stage key, computed once
+    per process and run settings and then shared, so frame-only and IntentVLA-mini start from
+    the same perception (and, with a stage cache, once for every run with the same key). Runs
+    on a forked RNG: it does not shift the training's random streams."""
     geometry = np.asarray(table["geometry"], np.float64)
     key = json.dumps([training_fields(cfg), geometry.shape, float(geometry.sum())], sort_keys=True)
     if key not in _PRETRAINED_CONTEXT:
         with torch.random.fork_rng():
             torch.manual_seed(cfg.seed)
             donor = ivm.IntentVLAPolicy(cfg.model_config("frame"))
-            out = pretrain_context_encoder(donor, table["images"], table["geometry"],
-                                           steps=cfg.context_pretrain_steps, seed=cfg.seed)
-        _PRETRAINED_CONTEXT[key] = (donor.model.context_encoder.state_dict(), out["seconds"])
-        print(f"context encoder pretrained on geometry in {out['seconds']:.1f}s "
-              f"({cfg.context_pretrain_steps} steps, loss {out['loss'][0]:.3f} -> "
-              f"{np.mean(out['loss'][-20:]):.3f}); every variant starts from it")
+
+            def compute():
+                out = pretrain_context_encoder(donor, table["images"], table["geometry"],
+                                               steps=cfg.context_pretrain_steps, seed=cfg.seed)
+                print(f"context encoder pretrained on geometry in {out['seconds']:.1f}s "
+                      f"({cfg.context_pretrain_steps} steps, loss {out['loss'][0]:.3f} -> "
+                      f"{np.mean(out['loss'][-20:]):.3f}); every variant starts from it")
+                return donor.model.context_encoder.state_dict(), out["seconds"]
+
+            settings = _pretraining_settings(donor.config, cfg.context_pretrain_steps, cfg.seed,
+                                             type(donor.model.context_encoder).__name__, leave_out=("history_",))
+            key_c = stage_key("context", donor.model.context_encoder, table, ("images", "geometry"), settings)
+            _PRETRAINED_CONTEXT[key] = (*cached_stage(cfg, "context", key_c, compute), key_c)
     return _PRETRAINED_CONTEXT[key]
 
 
@@ -579,18 +630,30 @@ def pretrain_encoders(policy: ivm.IntentVLAPolicy, variant: str, cfg: TrainConfi
     """The geometry pretrainings a fresh policy starts from: the shared q_psi weights, and for
     a toy g_phi its own pretraining (full-size backbones come pretrained)."""
     if cfg.context_pretrain_steps and isinstance(policy.model.context_encoder, ivm.CurrentContextEncoder):
-        weights, log["context_pretrain_seconds"] = pretrained_context_encoder(cfg, table)
+        weights, log["context_pretrain_seconds"], key = pretrained_context_encoder(cfg, table)
+        log["stage_keys"] = {**log.get("stage_keys", {}), "context": key}
         own = policy.model.context_encoder.state_dict()  # raw variants: more frame slots
         policy.model.context_encoder.load_state_dict(
             {k: v for k, v in weights.items() if own[k].shape == v.shape}, strict=False)
     if isinstance(policy.model.history_encoder, ivm.HistoryEncoder):
-        t0 = time.time()
-        pretrain_history_encoder(policy, table["images"], table["geometry"], table["episode"], table["step"],
-                                 seed=cfg.seed, frame_steps=cfg.history_pretrain_frame_steps,
-                                 window_steps=cfg.history_pretrain_window_steps)
-        log["pretrain_seconds"] = time.time() - t0
-        print(f"[{variant}] history encoder pretrained on geometry in {log['pretrain_seconds']:.1f}s "
-              "(no intent labels), then frozen")
+        enc = policy.model.history_encoder
+
+        def compute():
+            t0 = time.time()
+            pretrain_history_encoder(policy, table["images"], table["geometry"], table["episode"], table["step"],
+                                     seed=cfg.seed, frame_steps=cfg.history_pretrain_frame_steps,
+                                     window_steps=cfg.history_pretrain_window_steps)
+            print(f"[{variant}] history encoder pretrained on geometry in {time.time() - t0:.1f}s "
+                  "(no intent labels), then frozen")
+            return enc.state_dict(), time.time() - t0
+
+        settings = _pretraining_settings(enc.config, cfg.history_pretrain_frame_steps,
+                                         cfg.history_pretrain_window_steps, cfg.seed, type(enc).__name__)
+        key = stage_key("history", enc, table, ("images", "geometry", "episode", "step"), settings)
+        state, log["pretrain_seconds"] = cached_stage(cfg, "history", key, compute)
+        enc.load_state_dict(state)  # a no-op where it was just computed
+        enc.requires_grad_(not enc.config.freeze_history_encoder)
+        log["stage_keys"] = {**log.get("stage_keys", {}), "history": key}
 
 
 # ----------------------------------------------------------------------------- training
@@ -767,18 +830,9 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
             policies[variant], logs[variant] = train_policy(variant, cfg, demos)
     if rank:
         return []  # data-parallel training done; rank 0 evaluates
-    records = []
-    for variant, policy in policies.items():
-        print(f"[{variant}] closed-loop evaluation ({cfg.eval_episodes} episodes per task, "
-              f"history ablation: {cfg.history_ablation})")
-        for task_id in task_ids:
-            result = evaluation.evaluate(policy, task_id, cfg.seed, cfg.eval_episodes, cfg.model_samples,
-                                         cfg.history_ablation, cue_lag=cfg.task_cue_lag(task_id))
-            records.append({"policy": variant, **result,
-                            "train_seconds": logs[variant].get("train_seconds", float("nan")),
-                            "seed": cfg.seed, "history_ablation": cfg.history_ablation,
-                            "code_version": code_version(),
-                            "config": {"train": dataclasses.asdict(cfg), "model": policy.config.to_dict()}})
+    if not cfg.eval_episodes:  # training only: the policies are saved, nothing is evaluated
+        return []
+    records = [r for variant, policy in policies.items() for r in evaluation_records(cfg, variant, policy, logs[variant])]
     suffix = "" if cfg.history_ablation == "none" else f"_{cfg.history_ablation}"
     write_json(os.path.join(cfg.out, RESULTS_FILE.replace(".json", f"{suffix}.json")), records)
     print(evaluation.format_table(records))
@@ -789,6 +843,21 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
                                                   cfg.out, cfg.model_samples, cfg.history_ablation, suffix,
                                                   cue_lag=cfg.task_cue_lag(task_id)))
         print("figures: " + ", ".join(files))
+    return records
+
+
+def evaluation_records(cfg: TrainConfig, variant: str, policy: ivm.IntentVLAPolicy, log: dict) -> list[dict]:
+    """The closed-loop evaluation of one trained policy on each of the run's tasks, as results
+    records (the metrics, the training's seconds, the seed, the code version and the config)."""
+    print(f"[{variant}] closed-loop evaluation ({cfg.eval_episodes} episodes per task, "
+          f"history ablation: {cfg.history_ablation})")
+    records = []
+    for task_id in cfg.task_ids():
+        result = evaluation.evaluate(policy, task_id, cfg.seed, cfg.eval_episodes, cfg.model_samples,
+                                     cfg.history_ablation, cue_lag=cfg.task_cue_lag(task_id))
+        records.append({"policy": variant, **result, "train_seconds": log.get("train_seconds", float("nan")),
+                        "seed": cfg.seed, "history_ablation": cfg.history_ablation, "code_version": code_version(),
+                        "config": {"train": dataclasses.asdict(cfg), "model": policy.config.to_dict()}})
     return records
 
 

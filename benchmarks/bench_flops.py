@@ -178,8 +178,7 @@ def demo_tables(seed: int) -> dict[str, toy_env.Demos]:
 def row_config(row: str, seed: int) -> train_toy.TrainConfig:
     """The suite's config of ``row`` on the group's tasks, with tiny pretrainings and demos."""
     job = paper_tables.Job(row, GROUP, cue_lag=1, replan=4, seed=seed)
-    suite = argparse.Namespace(runs="", steps=train_toy.TrainConfig.steps, episodes=1, threads=0, fast=False)
-    return dataclasses.replace(paper_tables.job_config(job, suite), n_demos=N_DEMOS,
+    return dataclasses.replace(paper_tables.job_config(job, train_toy.TrainConfig.steps, 1, 0), n_demos=N_DEMOS,
                                context_pretrain_steps=PRETRAIN_STEPS, history_pretrain_frame_steps=PRETRAIN_STEPS,
                                history_pretrain_window_steps=PRETRAIN_STEPS)
 

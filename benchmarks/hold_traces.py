@@ -96,11 +96,11 @@ def summary(eps: list[dict], stages: list[np.ndarray]) -> dict:
 
 
 def trace_job(job: paper_tables.Job, suite, stages: list, episodes: int) -> dict | None:
-    """Dwell, still stretch and success of one finished lag-sweep job; None if it has not finished."""
-    cfg = paper_tables.job_config(job, suite)
-    if not paper_tables.finished(cfg):
+    """Dwell, still stretch and success of one trained lag-sweep job; None if it has not been trained."""
+    folder = paper_tables.trained_policy_dir(job, suite)
+    if folder is None:
         return None
-    policy = ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, paper_tables.ROWS[job.row].variant))
+    policy = ivm.IntentVLAPolicy.from_pretrained(folder)
     policy.eval()
     task_id = toy_env.resolve_task(job.group)
     seeds = toy_env.episode_seeds(job.seed, episodes, split="eval")
@@ -128,7 +128,9 @@ def main(argv=None) -> None:
     if args.threads < 1:
         ap.error(f"--threads={args.threads}; accepted: an int >= 1")
     torch.set_num_threads(args.threads)
-    suite = paper_tables.build_parser().parse_args(["--runs", args.runs])  # the suite's own settings
+    # the suite's own sizes (its default steps and episodes), for the keys of its trainings
+    suite = paper_tables.Suite(os.path.join(paper_tables.jobs.ROOT, "results", "paper_tables"), args.runs,
+                               steps=1000, episodes=50, threads=1)
     table = paper_tables.TABLES["lag_sweep"]
     task_id = toy_env.resolve_task(table.groups[0])
     seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
@@ -139,12 +141,9 @@ def main(argv=None) -> None:
         raise RuntimeError(f"the expert's still stretch differs from the cue lag at lags {wrong}: "
                            "the measure no longer counts what the task holds")
     jobs = paper_tables.jobs_of(table, [args.seed])
-    if not any(paper_tables.finished(paper_tables.job_config(job, suite)) for job in jobs):
-        outdated = paper_tables.outdated(jobs, suite)
-        ap.error(f"no lag-sweep job of seed {args.seed} under --runs={args.runs} has finished with this code"
-                 + (f" ({len(outdated)} were evaluated by other code: rerun paper_tables with --reevaluate)"
-                    if outdated else "; accepted: the run folders of `python -m benchmarks.paper_tables "
-                                     f"--tables lag_sweep --seeds {args.seed}`"))
+    if not any(paper_tables.trained_policy_dir(job, suite) for job in jobs):
+        ap.error(f"no lag-sweep job of seed {args.seed} under --runs={args.runs} has finished with this code; "
+                 f"accepted: the run folders of `python -m benchmarks.paper_tables --tables lag_sweep --seeds {args.seed}`")
     lines = [f"Dwell / still / success on {paper_tables.short(task_id)}, seed {args.seed}, {args.episodes} "
              f"episodes per job (medians; dwell: held frames within {NEAR} of the staging point; still: "
              "held frames in a row that stand still; the row's reach in frames in brackets):", "",
@@ -154,13 +153,13 @@ def main(argv=None) -> None:
     print("\n".join(lines), flush=True)
     for row in table.rows:
         row_jobs = [paper_tables.Job(row, table.groups[0], lag, table.replans[0], args.seed) for lag in table.cue_lags]
-        model = paper_tables.job_config(row_jobs[0], suite).model
+        model = paper_tables.job_config(row_jobs[0], suite.steps, suite.episodes, suite.threads).model
         window = dataclasses.replace(model, variant=paper_tables.ROWS[row].variant).variant_window()
         reach = 0 if window is None else window.max_back
         lines.append(f"| {paper_tables.ROWS[row].label} ({reach}) | "
                      + " | ".join(cell(trace_job(job, suite, stages, args.episodes)) for job in row_jobs) + " |")
         print(lines[-1], flush=True)
-    out = args.out or os.path.join(paper_tables.ROOT, "results", "paper_tables", f"hold_traces_seed{args.seed}.md")
+    out = args.out or os.path.join(paper_tables.jobs.ROOT, "results", "paper_tables", f"hold_traces_seed{args.seed}.md")
     command = " ".join(["python -m benchmarks.hold_traces"] + (argv if argv is not None else sys.argv[1:]))
     text = "\n".join([f"`{command}`", ""] + lines) + "\n"
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)

@@ -204,7 +204,7 @@ def pretrained_encoders(cfg: TrainConfig, demos: dict) -> dict:
     policy whose g_phi went through ``train_toy.pretrain_history_encoder`` with cfg's step counts}."""
     table = tt.concat_demos(demos)
     stats = ivm.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"])
-    weights, _ = tt.pretrained_context_encoder(cfg, table)
+    weights = tt.pretrained_context_encoder(cfg, table)[0]
     seed_everything(cfg.seed)
     frame = ivm.IntentVLAPolicy(cfg.model_config("frame"))
     frame.set_normalization(stats)

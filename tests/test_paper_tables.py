@@ -21,6 +21,8 @@ import pytest
 import torch
 
 import intentvla_mini as ivm
+import run_utils
+import toy_env
 import train_toy as tt
 from benchmarks import paper_tables as pt
 from test_model import build, make_demos, obs_of, tiny
@@ -47,7 +49,7 @@ def test_family_cells_average_tasks_per_seed_then_over_seeds():
                record("intent", OUT_AND_BACK, 12, 0.2)]  # seed 12 lacks CookAndReturn: left out
     assert pt.per_seed(records, "success_rate", [OUT_AND_BACK, COOK]) == [pytest.approx(0.7), pytest.approx(0.8)]
     table = pt.Table("t", ("intent",), groups=("back_and_forth",))
-    family = pt.render_grid(records, pt.dataclasses.replace(table, groups=("back_and_forth", "crossing_path")))
+    family = pt.render_grid(records, dataclasses.replace(table, groups=("back_and_forth", "crossing_path")))
     # per-seed family means 0.7 and 0.8 -> 0.75 +- 0.07; crossing_path has no record
     assert family[2] == "| IntentVLA-mini (K = 16) | 0.75 ± 0.07 | - | - | 10.0 ± 0.0 |"
     by_task = pt.render_grid(records, table)
@@ -98,8 +100,8 @@ def test_icc_families_average_only_the_cells_both_rows_measured():
 def test_claims_say_reproduces_or_not_with_the_numbers():
     rows = {"frame": 0.1, "raw_last4": 0.12, "raw_uniform": 0.3, "memory": 0.2, "memory_gphi": 0.25,
             "intent": 0.6, "oracle": 0.7}
-    records = [record(row, task, 10, value, group=pt.toy_env.TASKS[task].family)
-               for row, value in rows.items() for task in pt.toy_env.TASKS]
+    records = [record(row, task, 10, value, group=toy_env.TASKS[task].family)
+               for row, value in rows.items() for task in toy_env.TASKS]
     lines = pt.main_claims(records, pt.TABLES["main"])
     assert all("**reproduces**" in line for line in lines), lines
     records = [r if r["row"] != "oracle" else {**r, "success_rate": 0.5} for r in records]
@@ -155,8 +157,8 @@ def test_a_tie_in_a_wide_band_is_not_evidence():
 def test_component_claim_names_the_failing_relation_by_its_numbers():
     table = pt.TABLES["components"]
     means = {"frame": 0.2, "intent_current": 0.2, "intent_no_token": 0.5, "intent": 0.52}
-    records = [record(row, task, 10, v, group=pt.toy_env.TASKS[task].family)
-               for row, v in means.items() for task in pt.toy_env.TASKS]
+    records = [record(row, task, 10, v, group=toy_env.TASKS[task].family)
+               for row, v in means.items() for task in toy_env.TASKS]
     line = pt.family_claim(records, table, "components")
     assert "**within noise, not resolved**" in line  # full vs fusion-only: 0.02 < band
     records = [r if r["row"] != "intent_current" else {**r, "success_rate": 0.4} for r in records]
@@ -231,107 +233,179 @@ def test_training_at_the_benchmark_cue_lag(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the command
-def test_fast_mode_runs_every_table_and_a_second_call_reads_the_jobs_back(tmp_path, monkeypatch):
+FAST_SUITE = dict(steps=2, episodes=50, threads=1, fast=True)
+
+
+def no_work(*a, **k):
+    raise AssertionError("a job was trained or evaluated again")
+
+
+def test_fast_mode_runs_every_table_and_a_second_run_reruns_nothing(tmp_path, monkeypatch):
+    """--fast --workers 2 runs every table's code path; run again into the same --out, it trains
+    and evaluates nothing (and so takes seconds); --render into an empty folder shows no record."""
     out = str(tmp_path / "tables")
-    pt.main(["--fast", "--out", out])
+    pt.main(["--fast", "--out", out, "--workers", "2"])
     text = open(os.path.join(out, "tables.md")).read()
     for heading in ("AliasBench-mini", "cue lag 1", "History window K", "History encoder", "Components",
-                    "Success against cue lag", "replan interval", "ICC-L2", "P_switch by M", "Inference efficiency"):
+                    "Success against cue lag", "trained once, run at every r", "ICC-L2", "P_switch by M",
+                    "Inference efficiency"):
         assert heading in text, heading
     records = json.load(open(os.path.join(out, "records.json")))
-    rows = {r["row"] for r in records}
-    assert rows == {name for t in pt.TABLES.values() for name in t.rows}
+    assert {r["row"] for r in records} == {name for t in pt.TABLES.values() for name in t.rows}
     assert {r["replan"] for r in records} == {4, 6} and {r["cue_lag"] for r in records} == {0, 1}
     assert all(np.isfinite(r["success_rate"]) and "icc_l2_xy_mean" in r and "p_switch_by_m" in r for r in records)
-    efficiency = json.load(open(os.path.join(out, "efficiency.json")))
+    assert all(r["threads"] == 1 and r["eval_key"] == r["stage_keys"]["eval"] for r in records)
+    # the replan table's r = 4 and r = 6 jobs read one training
+    r4, r6 = (next(r for r in records if r["row"] == "intent" and r["group"] == pt.FAST_GROUP and r["cue_lag"] == 1
+                   and r["replan"] == r_) for r_ in (4, 6))
+    assert r4["stage_keys"]["train"] == r6["stage_keys"]["train"] and r4["eval_key"] != r6["eval_key"]
+    assert "2 steps per policy, 1 evaluation episodes per task, 1 torch thread(s) per job" in text
+    efficiency = json.load(open(os.path.join(out, "efficiency.json")))["rows"]
     assert {r["name"] for r in efficiency} >= {"intent (K = 16), cached", "intent (K = 16), uncached"}
     assert os.path.exists(os.path.join(out, "lag_sweep.png")) and os.path.exists(os.path.join(out, "p_switch_vs_r.png"))
 
-    def no_training(cfg):
-        raise AssertionError(f"{cfg.out} was trained again")
-
-    monkeypatch.setattr(tt, "run", no_training)
+    monkeypatch.setattr(pt.jobs, "run_unit", no_work)
+    monkeypatch.setattr(pt.jobs, "run_efficiency", no_work)
+    t0 = time.time()
+    pt.main(["--fast", "--out", out, "--workers", "2"])
+    assert time.time() - t0 < 30
+    assert json.load(open(os.path.join(out, "records.json"))) == records
     pt.main(["--fast", "--out", out, "--tables", "main", "window", "icc"])
     assert "History window K" in open(os.path.join(out, "tables.md")).read()
     assert "History encoder" not in open(os.path.join(out, "tables.md")).read()
-    # A command for some tables takes no other table's records out of the results folder.
-    key = lambda r: (r["row"], r["group"], r["cue_lag"], r["replan"], r["task"])  # noqa: E731
-    assert sorted(json.load(open(os.path.join(out, "records.json"))), key=key) == sorted(records, key=key)
-    empty = str(tmp_path / "empty")  # --render runs nothing: no finished job there, no record
+    assert json.load(open(os.path.join(out, "records.json"))) == records  # other tables' records stay
+    empty = str(tmp_path / "empty")  # --render runs nothing: no record there, none shown
     pt.main(["--fast", "--render", "--out", empty, "--tables", "main"])
-    assert json.load(open(os.path.join(empty, "records.json"))) == []
+    assert not os.path.exists(os.path.join(empty, "records.json"))
     assert "| frame-only | - | - |" in open(os.path.join(empty, "tables.md")).read()
-    # Another results folder over the same runs (as when processes split the jobs) finds every
-    # job and its wall time, which each job keeps in its run folder.
-    other = str(tmp_path / "other")
-    pt.main(["--fast", "--render", "--out", other, "--runs", os.path.join(out, "runs")])
-    assert len(json.load(open(os.path.join(other, "records.json")))) == len(records)
-    seconds = json.load(open(os.path.join(other, "job_seconds.json")))
-    assert len(seconds) == len({(r["row"], r["group"], r["cue_lag"], r["replan"]) for r in records})
-    assert all(v > 0 for v in seconds.values())
 
 
-def test_a_fresh_clone_takes_the_finished_jobs_from_the_committed_records(tmp_path, monkeypatch):
-    """Run folders are not committed, the results folder is: with the run folders gone, a job
-    whose records this code evaluated with the same steps and episodes is not run again and
-    renders as before; one whose records came from other steps is run again."""
-    out, runs = str(tmp_path / "tables"), str(tmp_path / "runs")
-    pt.main(["--fast", "--out", out, "--runs", runs, "--tables", "encoder"])
-    records = json.load(open(os.path.join(out, "records.json")))
-    table = open(os.path.join(out, "tables.md")).read()
-    assert {r["train_steps"] for r in records} == {2}
-    shutil.rmtree(runs)
-    trained = []
-    monkeypatch.setattr(tt, "run", lambda cfg: trained.append(cfg.out) or [])
-    pt.main(["--fast", "--out", out, "--runs", runs, "--tables", "encoder"])
-    assert trained == []
-    assert json.load(open(os.path.join(out, "records.json"))) == records
-    assert open(os.path.join(out, "tables.md")).read() == table
-    json.dump([{**r, "train_steps": 3} if r["row"] == "intent_cnn" else r for r in records],
-              open(os.path.join(out, "records.json"), "w"))
-    pt.main(["--fast", "--out", out, "--runs", runs, "--tables", "encoder"])
-    assert [os.path.basename(t) for t in trained] == ["intent_cnn"]
+@pytest.fixture(scope="module")
+def encoder_run(tmp_path_factory):
+    """The encoder table in FAST mode, run once (two jobs): its results folder and records."""
+    out = str(tmp_path_factory.mktemp("encoder") / "tables")
+    pt.main(["--fast", "--out", out, "--tables", "encoder", "--workers", "1", "--threads", "1"])
+    return out, json.load(open(os.path.join(out, "records.json")))
 
 
-def test_jobs_evaluated_by_other_code_are_refused_or_evaluated_again_untrained(tmp_path, monkeypatch):
-    """A finished job whose records other code evaluated is left out of the tables, refused
-    without --reevaluate, and with it evaluated again on its stored policy (not trained), its
-    records naming the code that trained it."""
+def fresh_copy(tmp_path, encoder_run) -> str:
     out = str(tmp_path / "tables")
-    pt.main(["--fast", "--out", out, "--tables", "encoder"])
-    args = pt.build_parser().parse_args(["--fast", "--runs", os.path.join(out, "runs")])
+    shutil.copytree(encoder_run[0], out, ignore=shutil.ignore_patterns("runs"))
+    return out
+
+
+def test_a_fresh_clone_trains_nothing_for_the_records_that_count(tmp_path, encoder_run, monkeypatch):
+    """Run folders are not committed, the results folder is: without them, the jobs whose
+    records count are not run again and render as before."""
+    out = fresh_copy(tmp_path, encoder_run)
+    table = open(os.path.join(out, "tables.md")).read()
+    monkeypatch.setattr(pt.jobs, "run_unit", no_work)
+    pt.main(["--fast", "--out", out, "--tables", "encoder", "--workers", "1", "--threads", "1"])
+    assert json.load(open(os.path.join(out, "records.json"))) == encoder_run[1]
+    assert open(os.path.join(out, "tables.md")).read().split("\n", 3)[3] == table.split("\n", 3)[3]
+
+
+def test_a_record_counts_only_for_the_sizes_and_settings_it_was_made_with(tmp_path, encoder_run, monkeypatch):
+    """Other episodes, steps, model samples or thread counts, or a changed row definition, give
+    other keys: the stored records do not count for such a job (a --render after it shows
+    none), and nothing is rewritten."""
+    out = fresh_copy(tmp_path, encoder_run)
+    monkeypatch.setattr(pt.keys, "MACHINE_LEDGER", str(tmp_path / "machine"))  # the fake digests below stay here
+    suite = pt.Suite(out, str(tmp_path / "runs"), **FAST_SUITE)
+    keys = pt.Keys(out)
     job = pt.Job("intent_cnn", pt.FAST_GROUP, 0, 4, pt.SUITE_SEEDS[0])
-    path = os.path.join(job.folder(args.runs), tt.RESULTS_FILE)
-    stored = json.load(open(path))
-    json.dump([{**r, "code_version": "0" * 16} for r in stored], open(path, "w"))
-    pt.main(["--fast", "--render", "--out", out, "--tables", "encoder"])
-    assert {r["row"] for r in json.load(open(os.path.join(out, "records.json")))} == {"intent"}
-    with pytest.raises(SystemExit):
-        pt.main(["--fast", "--out", out, "--tables", "encoder"])
+    records = encoder_run[1]
+    assert len(pt.counted(job, suite, keys, records)) == 1
+    for other in (dataclasses.replace(suite, threads=2), dataclasses.replace(suite, fast=False)):
+        assert pt.counted(job, other, keys, records) == []
+    for name, value in (("model_samples", 3), ("eval_episodes", 2), ("steps", 3)):
+        with monkeypatch.context() as m:
+            m.setitem(pt.FAST_SIZES, name, value)
+            assert pt.counted(job, suite, keys, records) == [], name
+    edited = [{**r, "n_episodes": 20} if r["row"] == "intent_cnn" else r for r in records]
+    assert pt.counted(job, suite, keys, edited) == []  # a record's sizes are checked, not just its keys
+    monkeypatch.setitem(pt.ROWS, "intent_cnn", pt.Row("cnn, another width", "intent",
+                                                       (("history_encoder", "cnn"), ("history_dim", 48))))
+    monkeypatch.setattr(pt.keys, "measure", lambda units, code=None: {
+        pt.keys.unit_name(*u): dict.fromkeys(("demos", "context", "history", "train", "eval"), "x") for u in units})
+    keys.ensure([job])
+    assert pt.counted(job, suite, keys, records) == []
+    for argv in (["--fast"], ["--episodes", "20"]):  # a render takes nothing out
+        pt.main(["--render", "--out", out, "--tables", "encoder", *argv])
+        assert json.load(open(os.path.join(out, "records.json"))) == records
 
-    def no_training(*a, **k):
-        raise AssertionError("trained again")
 
-    monkeypatch.setattr(tt, "train_policy", no_training)
-    pt.main(["--fast", "--out", out, "--tables", "encoder", "--reevaluate"])
-    again = json.load(open(path))
-    assert [(r["code_version"], r["trained_by"]) for r in again] == [(tt.code_version(), "0" * 16)]
-    assert again[0]["success_rate"] == stored[0]["success_rate"]
-    assert len(json.load(open(os.path.join(out, "records.json")))) == 2
+def test_records_are_checked_on_read_and_appended_under_the_lock(tmp_path, encoder_run):
+    """A record that is not what the suite writes is refused naming the file and the record; two
+    stores appending to one file keep both's records; a record with the same keys and other
+    numbers is refused; an older record of the same job and sizes is kept and marked."""
+    out = fresh_copy(tmp_path, encoder_run)
+    store = pt.RecordStore(out)
+    records = store.read()
+    path = os.path.join(out, "records.json")
+    for bad, message in (({**records[0], "success_rate": 7.5}, r"record 0: success_rate=7.5; accepted: a number in \[0, 1\]"),
+                         ({**records[0], "seed": "10"}, r"record 0: seed='10'; accepted: an integer >= 0"),
+                         ({k: v for k, v in records[0].items() if k != "row"}, r"record 0: no 'row'")):
+        json.dump([bad] + records[1:], open(path, "w"))
+        with pytest.raises(ValueError, match=message):
+            store.read()
+    json.dump({"not": "a list"}, open(path, "w"))
+    with pytest.raises(ValueError, match="records.json: not a list of records"):
+        store.read()
+    json.dump(records + [{**records[0], "success_rate": 1.0}], open(path, "w"))
+    with pytest.raises(ValueError, match=f"record {len(records)}: a second record"):
+        store.read()
+    json.dump(records, open(path, "w"))
+    # two processes that read the file at start each append: both records are kept
+    first, second = pt.RecordStore(out), pt.RecordStore(out)
+    a = {**records[0], "seed": 20, "eval_key": "a"}
+    b = {**records[0], "seed": 21, "eval_key": "b"}
+    assert first.append([a]) == 1 and second.append([b]) == 1 and first.append([a]) == 0
+    assert [r["seed"] for r in store.read()][-2:] == [20, 21]
+    with pytest.raises(ValueError, match="the same numbers for the same keys"):
+        store.append([{**a, "success_rate": 1.0}])
+    store.append([{**a, "eval_key": "c"}])  # the same job and sizes under other keys: the old is marked
+    marked = [r for r in store.read() if r["seed"] == 20]
+    assert [(r["eval_key"], r.get("replaced_by")) for r in marked] == [("a", "c"), ("c", None)]
 
 
-def test_a_resumed_jobs_time_adds_up_over_its_parts(tmp_path, monkeypatch):
+def test_a_training_code_change_trains_again_and_an_evaluation_change_only_evaluates(tmp_path, monkeypatch):
+    """With the run folders kept: a change of an evaluation digest evaluates the stored policy
+    again without training it; a change of a train digest trains again."""
+    out, runs = str(tmp_path / "tables"), str(tmp_path / "runs")
+    argv = ["--fast", "--out", out, "--runs", runs, "--tables", "encoder", "--rows", "intent_cnn", "--workers", "1"]
+    pt.main(argv)
+    keys = pt.Keys(out)
+    name = keys.entry(keys.source)
+    ledger = json.load(open(os.path.join(out, "fingerprints.json")))
+    unit = pt.keys.unit_name("intent_cnn", "crossing_path")
+
+    def change(stage):
+        ledger[name]["units"][unit][stage] += "-changed"
+        json.dump(ledger, open(os.path.join(out, "fingerprints.json"), "w"))
+
+    calls = []
+    real_train = pt.jobs.train
+    monkeypatch.setattr(pt.jobs, "train", lambda cfg: calls.append("train") or real_train(cfg))
+    change("eval")
+    pt.main(argv)
+    assert calls == []
+    change("train")
+    pt.main(argv)
+    assert calls == ["train"]
+    assert len([r for r in json.load(open(os.path.join(out, "records.json"))) if r["row"] == "intent_cnn"]) == 3
+
+
+def test_a_resumed_trainings_time_adds_up_over_its_parts(tmp_path, monkeypatch):
     """The part cut short (Ctrl-C) keeps its seconds; the resumed part adds to them; a fresh run
     of a folder made by other settings starts from zero."""
-    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
-    job = pt.Job("frame", "default", 1, 4, 10)
-    folder = job.folder(str(tmp_path))
+    folder = str(tmp_path / "train")
     os.makedirs(folder)
+    cfg = dataclasses.replace(pt.job_config(pt.Job("frame", "default", 1, 4, 10), 2, 0, 1), out=folder)
     open(os.path.join(folder, "run.json"), "w").write("{}")
     clock = iter([100.0, 130.0, 200.0, 210.0, 300.0, 305.0])
-    # paper_tables' own clock only (patching time.time itself would also feed other threads,
-    # such as a notebook kernel's client left by an earlier test).
-    monkeypatch.setattr(pt, "time", types.SimpleNamespace(time=lambda: next(clock)))
+    # the jobs module's own clock only (patching time.time itself would also feed other threads)
+    monkeypatch.setattr(pt.jobs, "time", types.SimpleNamespace(time=lambda: next(clock)))
     mismatch = {"why": ""}
     monkeypatch.setattr(tt, "run_folder_mismatch", lambda cfg, finished=True: mismatch["why"] if finished is False else "no results")
 
@@ -340,58 +414,34 @@ def test_a_resumed_jobs_time_adds_up_over_its_parts(tmp_path, monkeypatch):
 
     monkeypatch.setattr(tt, "run", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        pt.run_job(job, args)
-    seconds = lambda: json.load(open(os.path.join(folder, pt.JOB_SECONDS_FILE)))["seconds"]  # noqa: E731
+        pt.jobs.train(cfg)
+    seconds = lambda: json.load(open(os.path.join(folder, pt.jobs.TRAIN_SECONDS_FILE)))["seconds"]  # noqa: E731
     assert seconds() == 30.0
     monkeypatch.setattr(tt, "run", lambda cfg: [])
-    assert pt.run_job(job, args) and seconds() == 40.0  # resumed: 30 + 10
+    assert pt.jobs.train(cfg) == 40.0 and seconds() == 40.0  # resumed: 30 + 10
     mismatch["why"] = "other settings"
-    assert pt.run_job(job, args) and seconds() == 5.0
+    assert pt.jobs.train(cfg) == 5.0 and seconds() == 5.0
 
 
-def test_a_job_another_process_is_running_is_skipped_and_its_time_left_alone(tmp_path, monkeypatch, capsys):
-    """Tables share jobs (lag 1 and replan share r = 4): a second process reaching a job that
-    the first is running leaves it, instead of failing on the folder's lock."""
-    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
-    job = pt.Job("intent", "default", 1, 4, 12)
-    folder = job.folder(str(tmp_path))
+def test_a_training_another_process_holds_is_left_to_it(tmp_path, monkeypatch, encoder_run):
+    """Processes may share one --out and --runs: a training whose folder another live process
+    has locked (its pid and start time) is left to it; a lock naming a live pid with another
+    start time (a reused pid) names no owner."""
+    out = fresh_copy(tmp_path, encoder_run)
+    suite = pt.Suite(out, str(tmp_path / "runs"), **FAST_SUITE)
+    job = pt.Job("intent_cnn", pt.FAST_GROUP, 0, 4, pt.SUITE_SEEDS[0])
+    json.dump([r for r in encoder_run[1] if r["row"] != "intent_cnn"], open(os.path.join(out, "records.json"), "w"))
+    keys = pt.Keys(out)
+    tjob = pt.jobs.training_job(job)
+    folder = pt.jobs.train_folder(tjob, suite, keys.train_key(tjob, pt.jobs.job_cfg(tjob, suite)))
     os.makedirs(folder)
-    open(os.path.join(folder, ".lock"), "w").write(f"{os.getppid()}\n")  # a live process, not this one
-    monkeypatch.setattr(tt, "run", lambda cfg: pytest.fail("the job was run twice"))
-    assert not pt.run_job(job, args)
-    assert f"is in use by process {os.getppid()}" in capsys.readouterr().out
-    assert not os.path.exists(os.path.join(folder, pt.JOB_SECONDS_FILE))
-
-
-def test_a_running_job_keeps_its_time_up_to_each_checkpoint(tmp_path, monkeypatch):
-    """While a job runs, each new checkpoint writes the time up to it, so that a job killed
-    outright keeps what its resume will not redo."""
-    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
-    job = pt.Job("frame", "default", 1, 4, 10)
-    folder = job.folder(str(tmp_path))
-    monkeypatch.setattr(pt, "CLOCK_POLL_S", 0.01)
-    path = os.path.join(folder, pt.JOB_SECONDS_FILE)
-    seen, times = [], {}
-    checkpoint = os.path.join(folder, "frame", "checkpoint.pt")
-
-    def training(cfg):
-        times["entered"] = time.time()  # the job's clock started between "start" and now
-        os.makedirs(os.path.dirname(checkpoint), exist_ok=True)
-        open(checkpoint, "w").write("step 500")
-        deadline = time.time() + 5
-        while not os.path.exists(path) and time.time() < deadline:
-            time.sleep(0.01)
-        assert os.path.exists(path), "no time was written after the checkpoint"
-        seen.append(json.load(open(path))["seconds"])
-        time.sleep(0.2)  # the steps after the checkpoint: kept only when the job ends
-        return []
-
-    monkeypatch.setattr(tt, "run", training)
-    times["start"] = time.time()
-    assert pt.run_job(job, args)
-    written = os.path.getmtime(checkpoint)
-    assert written - times["entered"] - 1e-3 <= seen[0] <= written - times["start"] + 1e-3  # up to the checkpoint
-    assert json.load(open(path))["seconds"] >= seen[0] + 0.2
+    parent = os.getppid()
+    open(os.path.join(folder, ".lock"), "w").write(f"{parent} {run_utils.process_start(parent)}\n")
+    monkeypatch.setattr(pt.jobs, "train", no_work)
+    result = pt.run_unit([vars(job)], vars(suite))
+    assert result["ran"] == [] and f"is in use by process {parent}" in result["left"]
+    open(os.path.join(folder, ".lock"), "w").write(f"{parent} 1\n")  # a live pid, not the lock's process
+    assert run_utils.RunLock(folder).busy() is None
 
 
 # ----------------------------------------------------------------------------- the committed results
@@ -437,12 +487,13 @@ def test_readme_paper_tables_are_the_committed_ones():
 def test_one_job_of_the_main_table_reproduces_its_record(tmp_path, monkeypatch):
     """Reruns IntentVLA-mini on the multi-goal family at the benchmark lags (seed 10, about
     6 minutes on 2 cores) and compares with the committed record."""
-    monkeypatch.chdir(os.path.dirname(RESULTS) + "/..")
-    args = pt.build_parser().parse_args(["--runs", str(tmp_path)])
+    out = str(tmp_path / "out")
+    os.makedirs(out)
+    shutil.copy(os.path.join(RESULTS, "fingerprints.json"), out)
+    suite = pt.Suite(out, str(tmp_path / "runs"), steps=1000, episodes=50, threads=1)
     job = pt.Job("intent", "multi_goal", 0, 4, 10)
-    assert pt.run_job(job, args)
-    records = pt.job_records(job, args)
-    for r in records:
+    assert pt.run_unit([vars(job)], vars(suite))["ran"] == [job.name()]
+    for r in json.load(open(os.path.join(out, "records.json"))):
         stored = next(c for c in committed_records() if c["row"] == "intent" and c["task"] == r["task"]
                       and c["seed"] == 10 and c["cue_lag"] == 0 and c["replan"] == 4)
         assert abs(r["success_rate"] - stored["success_rate"]) <= 0.15, r["task"]

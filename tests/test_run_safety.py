@@ -56,12 +56,17 @@ def test_a_second_run_into_a_locked_folder_is_refused_and_a_stale_lock_taken_ove
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     (folder / run_utils.LOCK_FILE).write_text(dead.stdout.strip())  # a killed run's lock
     assert run_utils.RunLock(str(folder)).busy() is None  # its owner is gone
-    (folder / run_utils.LOCK_FILE).write_text(str(os.getppid()))
-    assert run_utils.RunLock(str(folder)).busy() == os.getppid()  # another live process holds it
+    parent = os.getppid()
+    (folder / run_utils.LOCK_FILE).write_text(f"{parent} {run_utils.process_start(parent)}")
+    assert run_utils.RunLock(str(folder)).busy() == parent  # another live process holds it
+    for stale in (str(parent), f"{parent} 1"):  # no start time, or another: a reused pid, no owner
+        (folder / run_utils.LOCK_FILE).write_text(stale)
+        assert run_utils.RunLock(str(folder)).busy() is None
     (folder / run_utils.LOCK_FILE).write_text(dead.stdout.strip())
     with pytest.warns(UserWarning, match="stale lock"):
         with run_utils.RunLock(str(folder)):
-            assert (folder / run_utils.LOCK_FILE).read_text().strip() == str(os.getpid())
+            assert (folder / run_utils.LOCK_FILE).read_text().split() == [str(os.getpid()),
+                                                                          run_utils.process_start(os.getpid())]
             assert run_utils.RunLock(str(folder)).busy() is None  # this process's own lock
 
 
