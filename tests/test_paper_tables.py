@@ -397,8 +397,9 @@ def test_a_training_code_change_trains_again_and_an_evaluation_change_only_evalu
 
 
 def test_a_resumed_trainings_time_adds_up_over_its_parts(tmp_path, monkeypatch):
-    """The part cut short (Ctrl-C) keeps its seconds; the resumed part adds to them; a fresh run
-    of a folder made by other settings starts from zero."""
+    """The part cut short (Ctrl-C) keeps its seconds; the resumed part adds to them; a folder
+    that holds a training of other settings than its name (its key) says is refused, naming
+    --runs, before any work."""
     folder = str(tmp_path / "train")
     os.makedirs(folder)
     cfg = dataclasses.replace(pt.job_config(pt.Job("frame", "default", 1, 4, 10), 2, 0, 1), out=folder)
@@ -419,8 +420,11 @@ def test_a_resumed_trainings_time_adds_up_over_its_parts(tmp_path, monkeypatch):
     assert seconds() == 30.0
     monkeypatch.setattr(tt, "run", lambda cfg: [])
     assert pt.jobs.train(cfg) == 40.0 and seconds() == 40.0  # resumed: 30 + 10
-    mismatch["why"] = "other settings"
-    assert pt.jobs.train(cfg) == 5.0 and seconds() == 5.0
+    mismatch["why"] = "made with other settings (stored, wanted): {'steps': (3, 2)}; accepted: the same settings"
+    monkeypatch.setattr(tt, "run", no_work)
+    with pytest.raises(ValueError, match=r"not the training its name says \(made with other settings .*\); "
+                                         "accepted: that folder removed, or another --runs"):
+        pt.jobs.train(cfg)
 
 
 def test_a_training_another_process_holds_is_left_to_it(tmp_path, monkeypatch, encoder_run):

@@ -154,7 +154,11 @@ def train(cfg: train_toy.TrainConfig) -> float:
     """Train (train_toy, no evaluation) into ``cfg.out``, resumed if it stopped part-way; returns
     the training's wall seconds over all its parts, also kept in the folder (written again at
     each checkpoint, so a job killed outright keeps the time its resume does not redo)."""
-    partial = os.path.exists(os.path.join(cfg.out, "run.json")) and not train_toy.run_folder_mismatch(cfg, False)
+    other = os.path.exists(os.path.join(cfg.out, "run.json")) and train_toy.run_folder_mismatch(cfg, False)
+    if other:  # a folder is named by its train key: only a hand-made or damaged one holds other settings
+        raise ValueError(f"{cfg.out}: not the training its name says ({other.split('; accepted')[0]}); accepted: "
+                         "that folder removed, or another --runs")
+    partial = os.path.exists(os.path.join(cfg.out, "run.json"))
     path = os.path.join(cfg.out, TRAIN_SECONDS_FILE)
     before = read_json(path)["seconds"] if partial and os.path.exists(path) else 0.0
     policy_dir = os.path.join(cfg.out, cfg.variants()[0])
