@@ -1,7 +1,7 @@
 """Plumbing shared by the project's modules, kept apart from the algorithm.
 
 What lives here: ``atomic_write`` (a crash or Ctrl-C never leaves a half-written file; the
-file gets the user's umask), ``write_json`` / ``read_json`` (NaN written as null, a broken file
+file gets the user's umask; a killed writer's temporary file is removed by the next write), ``write_json`` / ``read_json`` (NaN written as null, a broken file
 named in the error), ``check_zip`` (a damaged checkpoint is refused), ``check_writable`` and
 ``RunLock`` (one run per folder, checked before any work), ``seed_everything``,
 ``ProgressBar``, and ``code_hash`` (which code made a number).
@@ -28,10 +28,17 @@ from typing import Callable, Iterable
 import numpy as np
 
 
+TMP_PREFIX = ".tmp-"  # atomic_write's temporary files: .tmp-<pid>-<random>
+
+
 def atomic_write(path: str, write: Callable) -> None:
     """Call ``write(f)`` on a temporary file in the folder of ``path``, then rename it over
-    ``path``: a crash or Ctrl-C never leaves a half-written file."""
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(os.path.abspath(path)))
+    ``path``: a crash or Ctrl-C never leaves a half-written file. The temporary file names its
+    writer's pid; one left behind by a writer that was killed (kill -9, where no clean-up
+    runs) is removed by the next write into that folder."""
+    folder = os.path.dirname(os.path.abspath(path))
+    remove_stale_tmp(folder)
+    fd, tmp = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{os.getpid()}-", dir=folder)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -41,6 +48,23 @@ def atomic_write(path: str, write: Callable) -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def remove_stale_tmp(folder: str) -> list[str]:
+    """Remove the temporary files of ``atomic_write`` in ``folder`` whose writer no longer runs;
+    returns their paths."""
+    removed = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for name in names:
+        pid = name[len(TMP_PREFIX):].split("-", 1)[0]
+        if name.startswith(TMP_PREFIX) and pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            with contextlib.suppress(OSError):
+                os.remove(os.path.join(folder, name))
+                removed.append(os.path.join(folder, name))
+    return removed
 
 
 def _umask() -> int:
