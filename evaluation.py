@@ -349,11 +349,11 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
 
 
 def animate_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
-                     fps: int = 8, size: int = 112) -> str:
-    """The episodes of ``plot_rollouts`` (one per policy, same seed, same start) as one GIF,
-    side by side and step by step; inside an ambiguity window a panel has a red border and says
-    so. A policy that finishes early keeps showing its last frame. Written with matplotlib's
-    Pillow writer; returns ``out``."""
+                     fps: int = 8, size: int = 112, cue_lag: int = 1) -> str:
+    """The episodes of ``plot_rollouts`` (one per policy, same seed, same start, at ``cue_lag``)
+    as one GIF, side by side and step by step; inside an ambiguity window a panel has a red
+    border and says so. A policy that finishes early keeps showing its last frame. Written with
+    matplotlib's Pillow writer; returns ``out``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -361,7 +361,7 @@ def animate_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, see
 
     rows = []
     for name, policy in policies.items():
-        rows.append((name, run_episode(policy, task_id, seed, frames=True, render_size=size)))
+        rows.append((name, run_episode(policy, task_id, seed, frames=True, render_size=size, cue_lag=cue_lag)))
     n = max(len(ep["frames"]) for _, ep in rows)
     fig, axes = plt.subplots(1, len(rows), figsize=(2.3 * len(rows), 2.7), squeeze=False)
     images = []
@@ -409,30 +409,51 @@ def format_table(records: list[dict]) -> str:
 
 def main(argv=None) -> None:
     """Draw the side-by-side GIF of a trained run's policies on one task."""
-    import argparse
-    ap = argparse.ArgumentParser(
-        description="Draw one held-out episode of each policy of a run folder side by side, as a "
-                    "GIF: same task, same start, the ambiguity window marked in red.")
-    ap.add_argument("run", help="a run folder of train_toy.py (with one sub-folder per policy)")
-    ap.add_argument("--policies", default="frame,intent", help="comma-separated sub-folders, in panel order")
-    ap.add_argument("--task", default="MoveBlockOutAndBack", help="task id or bare name")
-    ap.add_argument("--seed", type=int, default=None,
-                    help="episode seed (default: the first evaluation episode of the run's seed)")
-    ap.add_argument("--out", default="docs/rollouts.gif", help="GIF to write")
-    ap.add_argument("--fps", type=int, default=8, help="frames per second")
-    args = ap.parse_args(argv)
-    task_id = toy_env.resolve_task(args.task)
-    policies = {}
-    for name in args.policies.split(","):
-        folder = os.path.join(args.run, name)
-        if not os.path.isdir(folder):
-            raise SystemExit(f"{folder!r} is not a folder; accepted: a policy sub-folder of {args.run!r}")
-        policies[name] = ivm.IntentVLAPolicy.from_pretrained(folder)
-        policies[name].eval()
-    if args.seed is None:  # the run's seed is in its results records
-        records = read_json(os.path.join(args.run, "results.json"))
-        args.seed = toy_env.episode_seeds(records[0]["seed"], 1, "eval")[0]
-    print(animate_rollouts(policies, task_id, args.seed, args.out, fps=args.fps))
+    import cli_checks
+
+    def draw(argv):
+        ap = cli_checks.ArgumentParser(
+            description="Draw one held-out episode of each policy of a run folder side by side, as a "
+                        "GIF: same task, same start, same cue lag, the ambiguity window marked in red.")
+        ap.add_argument("run", help="a run folder of train_toy.py (with one sub-folder per policy)")
+        ap.add_argument("--policies", default="frame,intent", type=cli_checks.comma_list(ivm.VARIANTS),
+                        help="comma-separated sub-folders, in panel order")
+        ap.add_argument("--task", default=None, type=cli_checks.task_name,
+                        help="task id or bare name (default: the run's first task)")
+        ap.add_argument("--cue-lag", type=cli_checks.cue_lag, default=None,
+                        help="cue lag of the episode (0: the task's benchmark lag; default: the one the run "
+                             "trained the task at)")
+        ap.add_argument("--allow-untrained", action="store_true",
+                        help="draw a task or cue lag the policies were not trained on (a warning says so)")
+        ap.add_argument("--seed", type=cli_checks.int_range(0), default=None,
+                        help="episode seed (default: the first evaluation episode of the run's seed)")
+        ap.add_argument("--out", default=None,
+                        help="GIF to write (default: <run>/rollouts_<task>.gif)")
+        ap.add_argument("--fps", type=cli_checks.int_range(1, 50), default=8, help="frames per second")
+        args = ap.parse_args(argv)
+        cli_checks.check_folder(args.run, "run", "a run folder of train_toy.py")
+        settings = cli_checks.run_settings(os.path.join(args.run, "policy"))
+        if args.task is None and not settings:
+            raise cli_checks.UsageError(f"{args.run} has no run.json that names its tasks; accepted: --task")
+        task_id = args.task or cli_checks.default_task(settings)
+        out = cli_checks.check_output(args.out or os.path.join(args.run, f"rollouts_{toy_env.TASKS[task_id].name}.gif"),
+                                      ("gif",))
+        seed = args.seed
+        if seed is None:  # the run's seed: in its run record, else in its results records
+            seed = settings.get("seed") if settings else None
+            if not isinstance(seed, int):
+                seed = cli_checks.results_seed(args.run)
+            seed = toy_env.episode_seeds(seed, 1, "eval")[0]
+        policies, cue_lag = {}, None
+        for name in args.policies.split(","):
+            folder = os.path.join(args.run, name)
+            if not os.path.isdir(folder):
+                raise cli_checks.UsageError(f"{folder!r} is not a folder; accepted: a policy sub-folder of {args.run!r}")
+            policies[name], _, cue_lag = cli_checks.load_policy_for_task(folder, task_id, args.cue_lag,
+                                                                         args.allow_untrained)
+        print(animate_rollouts(policies, task_id, seed, out, fps=args.fps, cue_lag=cue_lag))
+
+    cli_checks.command(draw)(argv)
 
 
 if __name__ == "__main__":
