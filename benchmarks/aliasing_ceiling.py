@@ -17,13 +17,13 @@ Wilson 95% interval within the task's step limit, and the switch probability 1 -
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import cli_checks  # noqa: E402
 import toy_env  # noqa: E402
 from evaluation import wilson_interval  # noqa: E402
 
@@ -105,15 +105,17 @@ def uncommitted_episode(task_id: str, seed: int, n_action_steps: int, rng: np.ra
     return False
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--episodes", type=int, default=200, help="episodes per task")
-    parser.add_argument("--n-action-steps", type=int, default=4, help="r, steps between decisions (as the policies' n_action_steps)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes and draws")
-    parser.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+    parser = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=cli_checks.int_range(1, 10**6 - 1), default=200, help="episodes per task")
+    parser.add_argument("--n-action-steps", type=cli_checks.int_range(1), default=4,
+                        help="r, steps between decisions (as the policies' n_action_steps)")
+    parser.add_argument("--seed", type=cli_checks.int_range(0, 999), default=0, help="seed of the episodes and draws")
+    parser.add_argument("--tasks", default="all", type=cli_checks.tasks_or_all,
+                        help="comma-separated task names, or 'all'")
     args = parser.parse_args(argv)
-    tasks = list(toy_env.TASKS) if args.tasks == "all" else [
-        toy_env.resolve_task(t.strip()) for t in args.tasks.split(",")]
+    tasks = args.tasks
     rng = np.random.default_rng(args.seed)
     print(f"uncommitted expert, r = {args.n_action_steps}, {args.episodes} held-out episodes per task")
     print(f"{'task':26s} {'success':>8s} {'95% CI':>13s} {'1 - 1/M':>8s}")

@@ -7,7 +7,6 @@ actions, the 48 px observation rendered every step) and the wall time to collect
 demos. Targets: >= 2,000 steps/s and <= 30 s for 200 demos. This is a benchmark, not a
 test: run it on a quiet machine.
 """
-import argparse
 import os
 import statistics
 import sys
@@ -18,6 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
+import cli_checks  # noqa: E402
 import toy_env  # noqa: E402
 
 
@@ -34,15 +34,15 @@ def steps_per_second(task_id: str, steps: int, size: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--steps", type=int, default=20000, help="env steps per repeat")
-    p.add_argument("--size", type=int, default=toy_env.DEFAULT_IMAGE_SIZE, help="image size")
-    p.add_argument("--repeats", type=int, default=5, help="repeats (the median is printed)")
-    p.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
-    args = p.parse_args()
-    tasks = list(toy_env.TASKS) if args.tasks == "all" else [
-        toy_env.resolve_task(t.strip()) for t in args.tasks.split(",")]
+@cli_checks.command
+def main(argv=None) -> None:
+    p = cli_checks.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--steps", type=cli_checks.int_range(1), default=20000, help="env steps per repeat")
+    p.add_argument("--size", type=cli_checks.int_range(16, 1024), default=toy_env.DEFAULT_IMAGE_SIZE, help="image size")
+    p.add_argument("--repeats", type=cli_checks.int_range(1), default=5, help="repeats (the median is printed)")
+    p.add_argument("--tasks", default="all", type=cli_checks.tasks_or_all, help="comma-separated task names, or 'all'")
+    args = p.parse_args(argv)
+    tasks = args.tasks
     print(f"{'task':<40} {'steps/s (median)':>17} {'200 demos (s)':>14} {'frames':>7}")
     for task_id in tasks:
         sps = statistics.median(steps_per_second(task_id, args.steps, args.size)

@@ -112,17 +112,22 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description="IntentVLA-mini inference efficiency (CPU)")
-    ap.add_argument("--calls", type=int, default=60, help="timed calls per model (medians want >= 50)")
-    ap.add_argument("--threads", type=int, default=2)
+    sys.path.insert(0, ROOT)
+    import cli_checks
+    cli_checks.command(measure)(argv)
+
+
+def measure(argv=None) -> None:
+    import cli_checks
+    ap = cli_checks.ArgumentParser(description="IntentVLA-mini inference efficiency (CPU)")
+    ap.add_argument("--calls", type=cli_checks.int_range(1), default=60, help="timed calls per model (medians want >= 50)")
+    ap.add_argument("--threads", type=cli_checks.int_range(1), default=2)
     ap.add_argument("--json", action="store_true", help="also print the rows as one JSON line, last")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker), args.calls, args.threads)))
         return
-    if args.calls < 1:
-        raise SystemExit(f"--calls={args.calls}; accepted: an integer >= 1")
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
     results = {}
     for name, spec in ROWS:

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import cli_checks  # noqa: E402
 import evaluation  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
@@ -110,33 +111,42 @@ def describe(ep: dict) -> str:
     return "\n".join(lines)
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("policy", help="a saved policy folder, e.g. runs/default/intent")
-    ap.add_argument("--task", default="MoveBlockOutAndBack", help="task id or bare name")
-    ap.add_argument("--seed", type=int, default=0, help="the run's seed (picks the eval episodes)")
-    ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per setting")
-    ap.add_argument("--cue-lag", type=int, default=1,
-                    help="the tasks' cue lag, as the policy was trained (0: the task's benchmark lag, as in "
-                         "benchmarks/paper_tables.py)")
-    ap.add_argument("--num-inference-steps", type=int, nargs="+", default=None,
+    ap.add_argument("--task", default=None, type=cli_checks.task_name,
+                    help="task id or bare name (default: the first task of the policy's run)")
+    ap.add_argument("--seed", type=cli_checks.int_range(0, 999), default=None,
+                    help="the run's seed, which picks the eval episodes (default: the one in the run's run.json, else 0)")
+    ap.add_argument("--episodes", type=cli_checks.int_range(1), default=50, help="held-out episodes per setting")
+    ap.add_argument("--cue-lag", type=cli_checks.cue_lag, default=None,
+                    help="the task's cue lag (0: the task's benchmark lag, as in benchmarks/paper_tables.py; "
+                         "default: the one the policy was trained at, read from its run's run.json, else 1)")
+    ap.add_argument("--allow-untrained", action="store_true",
+                    help="trace a task or cue lag the policy was not trained on (a warning says so)")
+    ap.add_argument("--num-inference-steps", type=cli_checks.int_range(1, 1000), nargs="+", default=None,
                     help="Euler steps at inference (default: the policy's own)")
-    ap.add_argument("--n-action-steps", type=int, nargs="+", default=None,
-                    help="replan interval r at inference (default: the policy's own)")
-    ap.add_argument("--show", type=int, default=3, help="failed episodes to print in full")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--n-action-steps", type=cli_checks.int_range(1), nargs="+", default=None,
+                    help="replan interval r at inference, at most the chunk size (default: the policy's own)")
+    ap.add_argument("--show", type=cli_checks.int_range(0), default=3, help="failed episodes to print in full")
+    ap.add_argument("--threads", type=cli_checks.int_range(1), default=2)
     args = ap.parse_args(argv)
+    cli_checks.check_folder(args.policy, "policy", "a saved policy folder, e.g. runs/default/intent")
     torch.set_num_threads(args.threads)
-    task_id = toy_env.resolve_task(args.task)
-    if not 0 <= args.cue_lag <= 100:
-        ap.error(f"--cue-lag={args.cue_lag}; accepted: 0 (the task's benchmark lag) or an int in [1, 100]")
-    cue_lag = args.cue_lag or toy_env.TASKS[task_id].benchmark_cue_lag
-    policy = ivm.IntentVLAPolicy.from_pretrained(args.policy)
-    policy.eval()
+    policy, task_id, cue_lag = cli_checks.load_policy_for_task(args.policy, args.task, args.cue_lag,
+                                                               args.allow_untrained)
+    chunk = policy.config.chunk_size
+    too_long = [r for r in args.n_action_steps or [] if r > chunk]
+    if too_long:
+        raise cli_checks.UsageError(f"--n-action-steps {' '.join(map(str, too_long))}: longer than the policy's "
+                                    f"chunk of {chunk} actions; accepted: integers in [1, {chunk}]")
+    seed = args.seed if args.seed is not None else (cli_checks.run_settings(args.policy) or {}).get("seed", 0)
     steps = args.num_inference_steps or [policy.config.num_inference_steps]
     rs = args.n_action_steps or [policy.config.n_action_steps]
-    seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
+    seeds = toy_env.episode_seeds(seed, args.episodes, split="eval")
+    print(f"{toy_env.TASKS[task_id].name} at cue lag {cue_lag}, seed {seed}, {len(seeds)} episodes", flush=True)
     shown = None
     for k, r in itertools.product(steps, rs):
         policy.config.num_inference_steps, policy.config.n_action_steps = k, r

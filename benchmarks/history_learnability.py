@@ -17,7 +17,6 @@ being learnt in a prototype). Wall times include the pretraining and the token c
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import cli_checks  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
 import train_toy as tt  # noqa: E402
 import toy_env  # noqa: E402
@@ -88,35 +88,39 @@ def run(name: str, demos, train_eps, test_eps, args) -> dict:
     return {"name": name, "curve": curve, "note": note, "seconds": time.time() - t0}
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--runs", nargs="+", default=list(RUNS), help=f"any of {RUNS}")
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--held-out", type=int, default=20, help="episodes kept out of training")
-    ap.add_argument("--steps", type=int, default=1500, help="training steps (frame, frozen encoders)")
-    ap.add_argument("--joint-steps", type=int, default=600, help="training steps of jointly trained encoders")
-    ap.add_argument("--frame-steps", type=int, default=400, help="pretraining phase 1 (single frames)")
-    ap.add_argument("--window-steps", type=int, default=300, help="pretraining phase 2 (windows)")
-    ap.add_argument("--k", type=int, default=16)
-    ap.add_argument("--batch-size", type=int, default=64)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--eval-every", type=int, default=100)
-    ap.add_argument("--eval-rows", type=int, default=1024)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
+    ap = cli_checks.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", nargs="+", default=list(RUNS), choices=RUNS, metavar="RUN", help=f"any of {RUNS}")
+    ap.add_argument("--episodes", type=cli_checks.int_range(2, 10**6 - 1), default=200)
+    ap.add_argument("--held-out", type=cli_checks.int_range(1), default=20, help="episodes kept out of training")
+    ap.add_argument("--steps", type=cli_checks.int_range(1), default=1500, help="training steps (frame, frozen encoders)")
+    ap.add_argument("--joint-steps", type=cli_checks.int_range(1), default=600,
+                    help="training steps of jointly trained encoders")
+    ap.add_argument("--frame-steps", type=cli_checks.int_range(0), default=400, help="pretraining phase 1 (single frames)")
+    ap.add_argument("--window-steps", type=cli_checks.int_range(0), default=300, help="pretraining phase 2 (windows)")
+    ap.add_argument("--k", type=cli_checks.int_range(1, 64), default=16)
+    ap.add_argument("--batch-size", type=cli_checks.int_range(1), default=64)
+    ap.add_argument("--lr", type=cli_checks.number(0, lo_open=True), default=1e-3)
+    ap.add_argument("--eval-every", type=cli_checks.int_range(1), default=100)
+    ap.add_argument("--eval-rows", type=cli_checks.int_range(1), default=1024)
+    ap.add_argument("--seed", type=cli_checks.int_range(0, 2**32 - 1), default=0)
+    ap.add_argument("--threads", type=cli_checks.int_range(1), default=2)
     args = ap.parse_args(argv)
+    if args.held_out >= args.episodes:
+        raise cli_checks.UsageError(f"--held-out={args.held_out} with --episodes={args.episodes}; accepted: "
+                                    "fewer held-out episodes than episodes")
     torch.set_num_threads(args.threads)
-    os.makedirs("demos_cache", exist_ok=True)
+    cache = cli_checks.project_path("demos_cache")
+    os.makedirs(cache, exist_ok=True)
     demos = toy_env.collect_demos(TASK, args.episodes, seed=0,
-                                  path=f"demos_cache/{TASK.split('/')[1]}_{args.episodes}.npz")
+                                  path=os.path.join(cache, f"{TASK.split('/')[1]}_{args.episodes}.npz"))
     eps = np.arange(demos.n_episodes)
     train_eps, test_eps = eps[: -args.held_out], eps[-args.held_out:]
     print(f"{TASK}: {len(demos)} rows, {len(train_eps)} train / {len(test_eps)} held-out episodes, "
           f"{int(np.asarray(demos.ambiguous).sum())} ambiguous rows; K = {args.k}, batch {args.batch_size}, lr {args.lr}")
     results = []
     for name in args.runs:
-        if name not in RUNS:
-            raise SystemExit(f"unknown run {name!r}; accepted: {RUNS}")
         print(f"== {name}", flush=True)
         results.append(run(name, demos, train_eps, test_eps, args))
         if results[-1]["note"]:

@@ -16,12 +16,14 @@ the table's, whose episodes run as a batch), and measures two things per episode
             that reaches back R frames sees one from before them while still <= R. The
             expert's count is exactly L (checked at every lag).
 
-    python -m benchmarks.hold_traces --seed 10 [--episodes 50] [--runs runs/paper_tables]
+    python -m benchmarks.hold_traces --seed 10 [--episodes 50] [--runs runs/paper_tables] [--out FILE.md]
 
 It prints one markdown table, row by lag: the median dwell, the median still stretch and the
 success of the traced episodes. The expert's row comes first, traced on the same episodes. The
-table also goes, under the command that made it, to ``--out`` (results/paper_tables/
-hold_traces_seed<seed>.md by default). It writes nothing else.
+table also goes, under the command that made it, to ``--out`` (runs/hold_traces/
+hold_traces_seed<seed>.md in the project by default; the committed tables are
+results/paper_tables/hold_traces_seed<seed>.md, written when ``--out`` names them). It writes
+nothing else.
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
+import cli_checks  # noqa: E402
 from benchmarks import failure_traces, paper_tables  # noqa: E402
 from run_utils import atomic_write  # noqa: E402
 
@@ -111,25 +114,35 @@ def cell(got: dict | None) -> str:
     return "-" if got is None else f"{got['dwell']:.0f} / {got['still']:.0f} / {got['success']:.2f}"
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seed", type=int, default=10, help="the suite seed whose lag-sweep jobs to trace")
-    ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per job (as the suite's)")
-    ap.add_argument("--runs", default="runs/paper_tables", help="the suite's run folders (as paper_tables --runs)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seed", type=cli_checks.int_range(0, 999, "the suite's: 10, 11, 12"), default=10,
+                    help="the suite seed whose lag-sweep jobs to trace")
+    ap.add_argument("--episodes", type=cli_checks.int_range(1), default=50,
+                    help="held-out episodes per job (as the suite's)")
+    ap.add_argument("--runs", default=None,
+                    help="the suite's run folders, as paper_tables --runs (default: runs/paper_tables in the project)")
+    ap.add_argument("--threads", type=cli_checks.int_range(1), default=1, help="torch threads")
     ap.add_argument("--out", default=None,
-                    help="markdown file for the table (default: results/paper_tables/hold_traces_seed<seed>.md)")
+                    help="markdown file for the table (default: runs/hold_traces/hold_traces_seed<seed>.md in "
+                         "the project)")
     args = ap.parse_args(argv)
-    if args.episodes < 1:
-        ap.error(f"--episodes={args.episodes}; accepted: an int >= 1")
-    if not 0 <= args.seed < 1000:
-        ap.error(f"--seed={args.seed}; accepted: an int in [0, 1000) (the suite's: 10, 11, 12)")
-    if args.threads < 1:
-        ap.error(f"--threads={args.threads}; accepted: an int >= 1")
+    args.runs = args.runs or cli_checks.project_path("runs", "paper_tables")
+    cli_checks.check_folder(args.runs, "--runs", "the --runs folder of benchmarks/paper_tables.py")
+    out = cli_checks.check_output(args.out or cli_checks.project_path("runs", "hold_traces",
+                                                                      f"hold_traces_seed{args.seed}.md"), ("md",))
     torch.set_num_threads(args.threads)
     suite = paper_tables.build_parser().parse_args(["--runs", args.runs])  # the suite's own settings
     table = paper_tables.TABLES["lag_sweep"]
+    jobs = paper_tables.jobs_of(table, [args.seed])
+    if not any(paper_tables.finished(paper_tables.job_config(job, suite)) for job in jobs):
+        outdated = paper_tables.outdated(jobs, suite)
+        ap.error(f"no lag-sweep job of seed {args.seed} under --runs={args.runs} has finished with this code"
+                 + (f" ({len(outdated)} were evaluated by other code: rerun paper_tables with --reevaluate)"
+                    if outdated else "; accepted: the run folders of `python -m benchmarks.paper_tables "
+                                     f"--tables lag_sweep --seeds {args.seed}`"))
     task_id = toy_env.resolve_task(table.groups[0])
     seeds = toy_env.episode_seeds(args.seed, args.episodes, split="eval")
     stages = [staging_point(task_id, s) for s in seeds]
@@ -138,13 +151,6 @@ def main(argv=None) -> None:
     if wrong:
         raise RuntimeError(f"the expert's still stretch differs from the cue lag at lags {wrong}: "
                            "the measure no longer counts what the task holds")
-    jobs = paper_tables.jobs_of(table, [args.seed])
-    if not any(paper_tables.finished(paper_tables.job_config(job, suite)) for job in jobs):
-        outdated = paper_tables.outdated(jobs, suite)
-        ap.error(f"no lag-sweep job of seed {args.seed} under --runs={args.runs} has finished with this code"
-                 + (f" ({len(outdated)} were evaluated by other code: rerun paper_tables with --reevaluate)"
-                    if outdated else "; accepted: the run folders of `python -m benchmarks.paper_tables "
-                                     f"--tables lag_sweep --seeds {args.seed}`"))
     lines = [f"Dwell / still / success on {paper_tables.short(task_id)}, seed {args.seed}, {args.episodes} "
              f"episodes per job (medians; dwell: held frames within {NEAR} of the staging point; still: "
              "held frames in a row that stand still; the row's reach in frames in brackets):", "",
@@ -160,7 +166,6 @@ def main(argv=None) -> None:
         lines.append(f"| {paper_tables.ROWS[row].label} ({reach}) | "
                      + " | ".join(cell(trace_job(job, suite, stages, args.episodes)) for job in row_jobs) + " |")
         print(lines[-1], flush=True)
-    out = args.out or os.path.join(paper_tables.ROOT, "results", "paper_tables", f"hold_traces_seed{args.seed}.md")
     command = " ".join(["python -m benchmarks.hold_traces"] + (argv if argv is not None else sys.argv[1:]))
     text = "\n".join([f"`{command}`", ""] + lines) + "\n"
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)

@@ -50,6 +50,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import cli_checks  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
 import train_toy  # noqa: E402
@@ -167,19 +168,22 @@ def policy_reads(policy: ivm.IntentVLAPolicy, demos, rows: np.ndarray, y: np.nda
             "chunk, swapped history": toward(swapped, y[other])}
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+    ap = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", help="a train_toy.py run folder with run.json and an intent/ policy folder")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--threads", type=cli_checks.int_range(1), default=1, help="torch threads (default 1)")
     ap.add_argument("--json", default="", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
+    if args.json:
+        cli_checks.check_output(args.json, ("json",), "--json")
     policy_dir, run_json = os.path.join(args.run, "intent"), os.path.join(args.run, "run.json")
     for path in (policy_dir, run_json):
         if not os.path.exists(path):
             ap.error(f"{path} does not exist; accepted: a train_toy.py run folder of an intent policy")
     torch.set_num_threads(args.threads)
-    settings = json.load(open(run_json))["settings"]
+    settings = cli_checks.run_settings(policy_dir)
     cfg = train_toy.TrainConfig(**{k: v for k, v in settings.items() if k != "model"})
     policy = ivm.IntentVLAPolicy.from_pretrained(policy_dir)
     policy.model.eval()

@@ -114,17 +114,26 @@ def run_child(args: list[str], threads: int) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--frames", type=int, default=2, help="window measured for the token list (default 2)")
-    ap.add_argument("--side", type=int, default=112, help="frame side in px, a multiple of 14 (default 112)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads per subprocess (default 1)")
+def main(argv=None) -> None:
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import cli_checks
+    cli_checks.command(measure)(argv)
+
+
+def measure(argv=None) -> None:
+    import cli_checks
+    ap = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=cli_checks.int_range(1, 64), default=2,
+                    help="window measured for the token list (default 2)")
+    ap.add_argument("--side", type=cli_checks.int_range(PATCH, 2048), default=112,
+                    help="frame side in px, a multiple of 14 (default 112)")
+    ap.add_argument("--threads", type=cli_checks.int_range(1), default=1, help="torch threads per subprocess (default 1)")
     ap.add_argument("--device", default="cpu", help="device of the token-list forward pass (default cpu)")
     ap.add_argument("--child", choices=("build", "tokens"), help=argparse.SUPPRESS)
     ap.add_argument("--heads", choices=("on", "off"), help=argparse.SUPPRESS)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     if a.side % PATCH:
-        ap.error(f"--side {a.side}: accepted: a multiple of {PATCH}")
+        ap.error(f"--side={a.side}; accepted: a multiple of {PATCH}")
     if a.child == "build":
         import torch
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))

@@ -26,6 +26,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import cli_checks  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
 import toy_env  # noqa: E402
 
@@ -127,16 +128,19 @@ def plot(table: dict[str, dict[str, float]], lags: dict[str, int], out: str) -> 
     plt.close(fig)
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--layouts", type=int, default=20, help="seeds (layouts) per task")
-    parser.add_argument("--out", default=None, help="PNG file for the figure (none if left out)")
-    parser.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+    parser = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--layouts", type=cli_checks.int_range(1, 10**6 - 1), default=20, help="seeds (layouts) per task")
+    parser.add_argument("--out", default=None,
+                        help="figure file, " + " or ".join(f".{f}" for f in cli_checks.IMAGE_FORMATS)
+                             + " (none if left out)")
+    parser.add_argument("--tasks", default="all", type=cli_checks.tasks_or_all,
+                        help="comma-separated task names, or 'all'")
     args = parser.parse_args(argv)
-    if args.layouts < 1:
-        raise SystemExit(f"--layouts={args.layouts}; accepted: an integer >= 1")
-    tasks = list(toy_env.TASKS) if args.tasks == "all" else [
-        toy_env.resolve_task(t.strip()) for t in args.tasks.split(",")]
+    tasks = args.tasks
+    if args.out:
+        cli_checks.check_output(args.out, cli_checks.IMAGE_FORMATS)
     table, lags = {}, {}
     print(f"fraction of ambiguity-window rows whose continuation (info['destination']) the rule's "
           f"frames determine; {args.layouts} layouts x every intent, expert episodes at the "
