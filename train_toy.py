@@ -209,8 +209,13 @@ def field_docs(cls) -> dict[str, str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command line: one flag per TrainConfig field and per settable model field."""
-    parser = argparse.ArgumentParser(
+    """The command line: one flag per TrainConfig field and per settable model field; the task
+    and policy lists and the seed are checked as they are parsed, the rest by
+    ``TrainConfig.validate`` before any work."""
+    import cli_checks
+    parse_as = {"tasks": cli_checks.task_list, "policies": cli_checks.comma_list(ivm.VARIANTS),
+                "seed": cli_checks.int_range(0, 999)}
+    parser = cli_checks.ArgumentParser(
         description="Train frame-only and IntentVLA-mini policies on the aliased toy tasks, "
                     "evaluate them in closed loop and compare success, ICC-L2 and P_switch.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -227,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
             if f.type == "bool":
                 group.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
             else:
-                kind = {"int": int, "float": float, "str": str, "dict": _json_object}[f.type]
+                kind = parse_as.get(f.name) or {"int": int, "float": float, "str": str, "dict": _json_object}[f.type]
                 group.add_argument(flag, type=kind, default=json.dumps(default) if f.type == "dict" else default,
                                    help=help_text + (" (a JSON object)" if f.type == "dict" else ""))
     return parser
@@ -793,21 +798,39 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
 
 
 def main(argv=None) -> None:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if int(os.environ.get("RANK", "0")):
-        sys.stdout = open(os.devnull, "w")  # under torchrun only rank 0 reports
-    try:
-        cfg = config_from_args(args)
-        run(cfg)
-    except KeyboardInterrupt:
-        sys.exit(130)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
-    finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
+    """The command line: a bad flag or folder ends with one line ``error: ...`` and exit 2.
+    The default --out lies under the project's runs/, whatever the current folder; a fresh
+    run (no --resume) into a folder that holds an unfinished run of its own settings is
+    refused, so that run's checkpoints are not overwritten."""
+    import cli_checks
+
+    def train(argv):
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if args.out == parser.get_default("out"):
+            args.out = cli_checks.project_path(args.out)
+        if int(os.environ.get("RANK", "0")):
+            sys.stdout = open(os.devnull, "w")  # under torchrun only rank 0 reports
+        try:
+            cfg = config_from_args(args)
+            if not (cfg.resume or cfg.eval_only or int(os.environ.get("RANK", "0"))):
+                cfg.validate()
+                kept = [os.path.join(cfg.out, v, "checkpoint.pt") for v in cfg.variants()]
+                kept = [p for p in kept if os.path.exists(p)]
+                record = os.path.join(cfg.out, train_plumbing.RUN_FILE)
+                if (kept and os.path.exists(record) and not RunLock(cfg.out).busy()
+                        and not run_folder_mismatch(cfg, require_finished=False)
+                        and run_folder_mismatch(cfg, require_finished=True)):
+                    raise cli_checks.UsageError(
+                        f"--out {cfg.out} holds an unfinished run of these settings, with checkpoints "
+                        f"({', '.join(kept)}); accepted: --resume to continue it, another --out, or remove "
+                        "the folder to start over")
+            run(cfg)
+        finally:
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
+    cli_checks.command(train)(argv)
 
 
 if __name__ == "__main__":
