@@ -1653,30 +1653,40 @@ def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(
-        description="Draw a filmstrip of one expert episode per task, with the ambiguity "
-                    "windows marked (red borders).")
-    parser.add_argument("--task", default="all",
-                        help="a task id or bare name, a family (%s), or 'all' (default)"
-                             % ", ".join(FAMILIES))
-    parser.add_argument("--out", default="strip.png", help="PNG file to write")
-    parser.add_argument("--seed", type=int, default=0, help="reset seed of the episode")
-    parser.add_argument("--every", type=int, default=4, help="draw every N-th step")
-    parser.add_argument("--size", type=int, default=128, help="pixels per frame in the strip")
-    parser.add_argument("--cue-lag", default="benchmark",
-                        help="'benchmark' (each task's benchmark_cue_lag, default) or an int >= 1")
-    args = parser.parse_args(argv)
-    cue_lag = args.cue_lag if args.cue_lag == "benchmark" else check_cue_lag(
-        int(args.cue_lag) if args.cue_lag.isdigit() else args.cue_lag)
-    if args.task == "all":
-        tasks = list(TASKS)
-    elif args.task in FAMILIES:
-        tasks = [k for k, s in TASKS.items() if s.family == args.task]
-    else:
-        tasks = [resolve_task(args.task)]
-    draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size,
-                   cue_lag=cue_lag)
-    print(f"wrote {args.out}")
+    """The filmstrip command line; a bad flag ends with one line ``error: ...`` and exit 2."""
+    import cli_checks
+
+    def lag(text: str):
+        return text if text == "benchmark" else cli_checks.int_range(1, 100, "or 'benchmark'")(text)
+
+    def draw(argv):
+        parser = cli_checks.ArgumentParser(
+            description="Draw a filmstrip of one expert episode per task, with the ambiguity "
+                        "windows marked (red borders).")
+        parser.add_argument("--task", default="all",
+                            help="a task id or bare name, a family (%s), or 'all' (default)"
+                                 % ", ".join(FAMILIES))
+        parser.add_argument("--out", default="strip.png", help="PNG file to write")
+        parser.add_argument("--seed", type=cli_checks.int_range(0, 2**32 - 1), default=0,
+                            help="reset seed of the episode")
+        parser.add_argument("--every", type=cli_checks.int_range(1), default=4, help="draw every N-th step")
+        parser.add_argument("--size", type=cli_checks.int_range(16, 1024), default=128,
+                            help="pixels per frame in the strip")
+        parser.add_argument("--cue-lag", default="benchmark", type=lag,
+                            help="'benchmark' (each task's benchmark_cue_lag, default) or an int in [1, 100]")
+        args = parser.parse_args(argv)
+        if args.task == "all":
+            tasks = list(TASKS)
+        elif args.task in FAMILIES:
+            tasks = [k for k, s in TASKS.items() if s.family == args.task]
+        else:
+            tasks = [cli_checks.task_name(args.task)]
+        cli_checks.check_output(args.out, cli_checks.IMAGE_FORMATS)
+        draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size,
+                       cue_lag=args.cue_lag)
+        print(f"wrote {args.out}")
+
+    cli_checks.command(draw)(argv)
 
 
 if __name__ == "__main__":
