@@ -401,7 +401,15 @@ class AliasedTableEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode. For crossing-path tasks ``options={"start_place": k}`` fixes
         where the object starts (the layout still comes from ``seed``), which puts two intents
-        into one layout."""
+        into one layout. Any other option key is refused (the cue lag, for one, is set when the
+        env is made: ``make_env(task, cue_lag=L)``)."""
+        unknown = sorted(set(options or {}) - {"start_place"}, key=str)
+        if unknown:
+            keys = ", ".join(map(repr, unknown))
+            accepted = f"{{{self.intent_option!r}: ...}}" if self.intent_option else "None (this task takes no option)"
+            raise ValueError(f"reset options {keys} on {self.spec_name}; accepted: {accepted}"
+                             + ("; the cue lag is set when the env is made: make_env(task, cue_lag=L)"
+                                if "cue_lag" in unknown else ""))
         super().reset(seed=seed)
         rng = self.np_random
         self.places, start = self._sample_layout(rng)
@@ -423,6 +431,7 @@ class AliasedTableEnv(gym.Env):
         self.hold_done = False  # that stretch has lasted cue_lag frames: the expert goes on
         self._backgrounds = {}
         self._init_progress()
+        self.ended = ""
         return self._observation(), self._info()
 
     def _agent_start(self, rng: np.random.Generator) -> np.ndarray:
@@ -460,6 +469,9 @@ class AliasedTableEnv(gym.Env):
     def step(self, action):
         if self._space is None:
             raise RuntimeError("call reset() before step()")
+        if self.ended:
+            raise RuntimeError(f"{self.spec_name}: the episode has ended ({self.ended}); accepted: reset() "
+                               "before the next step()")
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         dim = self.action_space.shape[0]
         if action.shape != (dim,):
@@ -492,6 +504,9 @@ class AliasedTableEnv(gym.Env):
         self._update_hold()
         success = self._is_success()
         truncated = not success and self.elapsed >= self.max_episode_steps
+        # Why the episode has ended ('' while it runs): a step after it is refused.
+        self.ended = (f"terminated at step {self.elapsed}: success" if success else
+                      f"truncated at step {self.elapsed}, the step limit" if truncated else "")
         return self._observation(), float(success), bool(success), truncated, self._info()
 
     def _confine(self, k: int, target: np.ndarray) -> np.ndarray:
