@@ -52,7 +52,7 @@ class ArgumentParser(argparse.ArgumentParser):
     usage block; ``--help`` still shows it."""
 
     def error(self, message: str):
-        self.exit(2, f"error: {one_line(message)} (see {self.prog} --help)\n")
+        self.exit(2, f"error: {one_line(message)} (see --help)\n")
 
 
 def one_line(text) -> str:

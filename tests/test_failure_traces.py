@@ -21,4 +21,5 @@ def test_traced_episode_runs_the_task_at_the_given_cue_lag(monkeypatch):
 def test_a_cue_lag_out_of_range_is_refused_with_what_is_accepted(capsys, lag):
     with pytest.raises(SystemExit):
         ft.main(["runs/none/intent", "--cue-lag", lag])
-    assert f"--cue-lag={lag}; accepted: 0 (the task's benchmark lag) or an int in [1, 100]" in capsys.readouterr().err
+    assert (f"argument --cue-lag: '{lag}'; accepted: an integer in [0, 100] (0: each task's benchmark lag; "
+            "1: no hold)") in capsys.readouterr().err

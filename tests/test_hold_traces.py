@@ -40,9 +40,9 @@ def test_the_experts_still_stretch_is_the_cue_lag_and_its_dwell_adds_the_way_in_
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--episodes", "0"], "--episodes=0; accepted: an int >= 1"),
-    (["--threads", "0"], "--threads=0; accepted: an int >= 1"),
-    (["--seed", "1000"], "--seed=1000; accepted: an int in [0, 1000)"),
+    (["--episodes", "0"], "argument --episodes: '0'; accepted: an integer >= 1"),
+    (["--threads", "0"], "argument --threads: '0'; accepted: an integer >= 1"),
+    (["--seed", "1000"], "argument --seed: '1000'; accepted: an integer in [0, 999] (the suite's: 10, 11, 12)"),
 ])
 def test_bad_input_is_refused_with_what_is_accepted(capsys, argv, message):
     with pytest.raises(SystemExit):
