@@ -87,7 +87,7 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
 
 
 @pytest.mark.parametrize("flags,message", [
-    (["--policies", "frame,bogus"], "policy 'bogus'; accepted"),
+    (["--policies", "frame,bogus"], "'bogus' in 'frame,bogus'; accepted"),
     (["--tasks", "Nope"], "unknown task 'Nope'"),
     (["--history-ablation", "erase"], "history_ablation='erase'; accepted"),
     (["--steps", "0"], "steps=0; accepted"),
