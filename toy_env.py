@@ -1694,8 +1694,11 @@ def main(argv=None) -> None:
             tasks = list(TASKS)
         elif args.task in FAMILIES:
             tasks = [k for k, s in TASKS.items() if s.family == args.task]
+        elif args.task in TASKS or args.task in {s.name for s in TASKS.values()}:
+            tasks = [resolve_task(args.task)]
         else:
-            tasks = [cli_checks.task_name(args.task)]
+            raise cli_checks.UsageError(f"--task={args.task!r}; accepted: 'all', a family ({', '.join(FAMILIES)}) "
+                                        f"or a task ({', '.join(s.name for s in TASKS.values())}, or their ids)")
         cli_checks.check_output(args.out, cli_checks.IMAGE_FORMATS)
         draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size,
                        cue_lag=args.cue_lag)

@@ -14,8 +14,13 @@ episode is filed under one failure mode:
     never grasped          the gripper never held the object
     ran out of steps       none of the above: still on its way when the step limit came
 
-    python benchmarks/failure_traces.py runs/default/intent --task MoveBlockOutAndBack \\
+    python benchmarks/failure_traces.py runs/default/intent [--task MoveBlockOutAndBack] \\
         [--seed 0] [--episodes 50] [--cue-lag 1] [--num-inference-steps 4 8] [--n-action-steps 4 2] [--show 3]
+
+The task, the seed and the cue lag default to the policy's run (its ``run.json``: its first
+task, its seed, the cue lag it trained that task at); a task or cue lag the policy was not
+trained on, or of another action size, is refused (``--allow-untrained`` traces the first two
+anyway, with a warning), and so is a replan interval longer than its chunk.
 
 ``--num-inference-steps`` and ``--n-action-steps`` take several values: every combination is
 evaluated on the same episodes and one line per combination is printed (success, the count per
