@@ -41,7 +41,6 @@ nor its g_phi saw them). This file only measures; nothing in it trains a policy.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 

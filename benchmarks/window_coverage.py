@@ -19,7 +19,6 @@ has shown cannot be recovered by any rule (the cue is still to come); they count
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
