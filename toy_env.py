@@ -401,7 +401,15 @@ class AliasedTableEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start an episode. For crossing-path tasks ``options={"start_place": k}`` fixes
         where the object starts (the layout still comes from ``seed``), which puts two intents
-        into one layout."""
+        into one layout. Any other option key is refused (the cue lag, for one, is set when the
+        env is made: ``make_env(task, cue_lag=L)``)."""
+        unknown = sorted(set(options or {}) - {"start_place"}, key=str)
+        if unknown:
+            keys = ", ".join(map(repr, unknown))
+            accepted = f"{{{self.intent_option!r}: ...}}" if self.intent_option else "None (this task takes no option)"
+            raise ValueError(f"reset options {keys} on {self.spec_name}; accepted: {accepted}"
+                             + ("; the cue lag is set when the env is made: make_env(task, cue_lag=L)"
+                                if "cue_lag" in unknown else ""))
         super().reset(seed=seed)
         rng = self.np_random
         self.places, start = self._sample_layout(rng)
@@ -423,6 +431,7 @@ class AliasedTableEnv(gym.Env):
         self.hold_done = False  # that stretch has lasted cue_lag frames: the expert goes on
         self._backgrounds = {}
         self._init_progress()
+        self.ended = ""
         return self._observation(), self._info()
 
     def _agent_start(self, rng: np.random.Generator) -> np.ndarray:
@@ -460,6 +469,9 @@ class AliasedTableEnv(gym.Env):
     def step(self, action):
         if self._space is None:
             raise RuntimeError("call reset() before step()")
+        if self.ended:
+            raise RuntimeError(f"{self.spec_name}: the episode has ended ({self.ended}); accepted: reset() "
+                               "before the next step()")
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         dim = self.action_space.shape[0]
         if action.shape != (dim,):
@@ -492,6 +504,9 @@ class AliasedTableEnv(gym.Env):
         self._update_hold()
         success = self._is_success()
         truncated = not success and self.elapsed >= self.max_episode_steps
+        # Why the episode has ended ('' while it runs): a step after it is refused.
+        self.ended = (f"terminated at step {self.elapsed}: success" if success else
+                      f"truncated at step {self.elapsed}, the step limit" if truncated else "")
         return self._observation(), float(success), bool(success), truncated, self._info()
 
     def _confine(self, k: int, target: np.ndarray) -> np.ndarray:
@@ -1653,30 +1668,43 @@ def draw_filmstrip(tasks: list[str], out: str, seed: int = 0, every: int = 4,
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(
-        description="Draw a filmstrip of one expert episode per task, with the ambiguity "
-                    "windows marked (red borders).")
-    parser.add_argument("--task", default="all",
-                        help="a task id or bare name, a family (%s), or 'all' (default)"
-                             % ", ".join(FAMILIES))
-    parser.add_argument("--out", default="strip.png", help="PNG file to write")
-    parser.add_argument("--seed", type=int, default=0, help="reset seed of the episode")
-    parser.add_argument("--every", type=int, default=4, help="draw every N-th step")
-    parser.add_argument("--size", type=int, default=128, help="pixels per frame in the strip")
-    parser.add_argument("--cue-lag", default="benchmark",
-                        help="'benchmark' (each task's benchmark_cue_lag, default) or an int >= 1")
-    args = parser.parse_args(argv)
-    cue_lag = args.cue_lag if args.cue_lag == "benchmark" else check_cue_lag(
-        int(args.cue_lag) if args.cue_lag.isdigit() else args.cue_lag)
-    if args.task == "all":
-        tasks = list(TASKS)
-    elif args.task in FAMILIES:
-        tasks = [k for k, s in TASKS.items() if s.family == args.task]
-    else:
-        tasks = [resolve_task(args.task)]
-    draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size,
-                   cue_lag=cue_lag)
-    print(f"wrote {args.out}")
+    """The filmstrip command line; a bad flag ends with one line ``error: ...`` and exit 2."""
+    import cli_checks
+
+    def lag(text: str):
+        return text if text == "benchmark" else cli_checks.int_range(1, 100, "or 'benchmark'")(text)
+
+    def draw(argv):
+        parser = cli_checks.ArgumentParser(
+            description="Draw a filmstrip of one expert episode per task, with the ambiguity "
+                        "windows marked (red borders).")
+        parser.add_argument("--task", default="all",
+                            help="a task id or bare name, a family (%s), or 'all' (default)"
+                                 % ", ".join(FAMILIES))
+        parser.add_argument("--out", default="strip.png", help="PNG file to write")
+        parser.add_argument("--seed", type=cli_checks.int_range(0, 2**32 - 1), default=0,
+                            help="reset seed of the episode")
+        parser.add_argument("--every", type=cli_checks.int_range(1), default=4, help="draw every N-th step")
+        parser.add_argument("--size", type=cli_checks.int_range(16, 1024), default=128,
+                            help="pixels per frame in the strip")
+        parser.add_argument("--cue-lag", default="benchmark", type=lag,
+                            help="'benchmark' (each task's benchmark_cue_lag, default) or an int in [1, 100]")
+        args = parser.parse_args(argv)
+        if args.task == "all":
+            tasks = list(TASKS)
+        elif args.task in FAMILIES:
+            tasks = [k for k, s in TASKS.items() if s.family == args.task]
+        elif args.task in TASKS or args.task in {s.name for s in TASKS.values()}:
+            tasks = [resolve_task(args.task)]
+        else:
+            raise cli_checks.UsageError(f"--task={args.task!r}; accepted: 'all', a family ({', '.join(FAMILIES)}) "
+                                        f"or a task ({', '.join(s.name for s in TASKS.values())}, or their ids)")
+        cli_checks.check_output(args.out, cli_checks.IMAGE_FORMATS)
+        draw_filmstrip(tasks, args.out, seed=args.seed, every=args.every, size=args.size,
+                       cue_lag=args.cue_lag)
+        print(f"wrote {args.out}")
+
+    cli_checks.command(draw)(argv)
 
 
 if __name__ == "__main__":

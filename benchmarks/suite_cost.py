@@ -21,7 +21,6 @@ committed times, not a measurement of a new run.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -29,6 +28,7 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+import cli_checks  # noqa: E402
 from benchmarks.paper_tables import spec  # noqa: E402
 from benchmarks.paper_tables.jobs import training_job, units_of  # noqa: E402
 
@@ -60,12 +60,13 @@ def job_parts(seconds: dict, records: list[dict]) -> dict:
     return parts
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description="The suite's cost in minutes of jobs, before and after sharing "
-                                             "its stages, from the committed job times.")
-    ap.add_argument("--seeds", type=int, nargs="+", default=list(spec.SUITE_SEEDS))
+    ap = cli_checks.ArgumentParser(description="The suite's cost in minutes of jobs, before and after sharing "
+                                               "its stages, from the committed job times.")
+    ap.add_argument("--seeds", type=cli_checks.int_range(0), nargs="+", default=list(spec.SUITE_SEEDS))
     ap.add_argument("--tables", nargs="+", default=list(spec.TABLES), choices=tuple(spec.TABLES))
-    ap.add_argument("--workers", type=int, default=2, help="workers of the wall-clock schedule")
+    ap.add_argument("--workers", type=cli_checks.int_range(1), default=2, help="workers of the wall-clock schedule")
     args = ap.parse_args(argv)
     seconds = json.load(open(os.path.join(RESULTS, "job_seconds.json")))
     records = json.load(open(os.path.join(RESULTS, "records.json")))

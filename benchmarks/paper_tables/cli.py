@@ -8,6 +8,7 @@ import os
 import sys
 import time
 
+import cli_checks
 from run_utils import FileLock, read_json, write_json
 
 from . import jobs as jobs_mod
@@ -19,38 +20,26 @@ from .spec import FAMILY_GROUPS, FAST_GROUP, ROWS, SUITE_SEEDS, TABLE_ORDER, TAB
 ROOT = jobs_mod.ROOT
 
 
-def _at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}; accepted: an integer >= {low}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{value}; accepted: an integer >= {low}")
-        return value
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = cli_checks.ArgumentParser(
         description="Train and evaluate every row of the paper's tables at toy scale, and render them as "
                     "markdown and figures. Each training and evaluation is stored under a key of what it "
                     "depends on (its settings and a fingerprint of the code it runs): what counts already is "
                     "not run again, on this machine or from the committed records.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--seeds", type=_at_least(0), nargs="+", default=list(SUITE_SEEDS),
+    ap.add_argument("--seeds", type=cli_checks.int_range(0), nargs="+", default=list(SUITE_SEEDS),
                     help="seeds of every job (0-9 were used to develop and report the default job)")
     ap.add_argument("--tables", nargs="+", default=list(TABLE_ORDER), choices=TABLE_ORDER,
                     help="tables to run and render (icc and p_switch read the main table's jobs)")
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS, help="run only the jobs on these families")
     ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
                     help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows)")
-    ap.add_argument("--steps", type=_at_least(1), default=1000,
+    ap.add_argument("--steps", type=cli_checks.int_range(1), default=1000,
                     help="optimiser steps of every policy (the same for all rows)")
-    ap.add_argument("--episodes", type=_at_least(1), default=50, help="closed-loop evaluation episodes per task")
-    ap.add_argument("--workers", type=_at_least(1), default=os.cpu_count() or 1,
+    ap.add_argument("--episodes", type=cli_checks.int_range(1), default=50, help="closed-loop evaluation episodes per task")
+    ap.add_argument("--workers", type=cli_checks.int_range(1), default=os.cpu_count() or 1,
                     help="worker processes running jobs side by side, longest first (default: the cores)")
-    ap.add_argument("--threads", type=_at_least(0), default=0,
+    ap.add_argument("--threads", type=cli_checks.int_range(0), default=0,
                     help="torch threads per worker (0: the cores shared out over the workers); the thread "
                          "count changes numbers bit for bit, so it is part of each training's key")
     ap.add_argument("--engine", choices=("local", "dask"), default="local",
@@ -59,9 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="with --engine dask: the scheduler to send units to (tcp://HOST:8786); --out and --runs "
                          "must lie on a filesystem every worker shares, at the same path, and --threads must be given")
-    ap.add_argument("--out", default=os.path.join("results", "paper_tables"),
+    ap.add_argument("--out", default=cli_checks.project_path("results", "paper_tables"),
                     help="results folder: records, fingerprints, tables, figures")
-    ap.add_argument("--runs", default=os.path.join("runs", "paper_tables"),
+    ap.add_argument("--runs", default=cli_checks.project_path("runs", "paper_tables"),
                     help="where trainings (run folders, checkpoints) and the shared pretrainings go")
     ap.add_argument("--render", action="store_true",
                     help="run nothing: render the tables from the records that count for this code")
@@ -74,13 +63,14 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+@cli_checks.command
 def main(argv=None) -> None:
     ap = build_parser()
     args = ap.parse_args(argv)
     if args.fast:  # one seed; nothing written beside the real results
         args.seeds = args.seeds[:1]
         if args.out == ap.get_default("out"):
-            args.out = os.path.join("runs", "paper_tables_fast")
+            args.out = cli_checks.project_path("runs", "paper_tables_fast")
         if args.runs == ap.get_default("runs"):
             args.runs = os.path.join(args.out, "runs")
     if args.scheduler and (args.engine != "dask" or not args.threads):
