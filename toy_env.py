@@ -57,7 +57,6 @@ Coordinates and actions
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import os

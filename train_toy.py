@@ -51,6 +51,7 @@ from train_plumbing import (Checkpoint, CtrlC, TrainingDiverged, agree_across_ra
 
 DEFAULT_TASKS = ("IntentVLAMini/MoveBlockOutAndBack-v0", "IntentVLAMini/MoveBlockToOtherGrid-v0")
 RESULTS_FILE = "results.json"
+DEMOS_CACHE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos_cache")  # whatever the current folder
 # Model fields fixed by the toy tasks or set per policy, so not command-line flags.
 FIXED_MODEL_FIELDS = ("variant", "image_size", "proprio_dim", "action_dim", "geometry_dim",
                       "instructions", "num_intents")
@@ -306,11 +307,12 @@ def run_folder_mismatch(cfg: TrainConfig, require_finished: bool = True) -> str:
 
 # ----------------------------------------------------------------------------- data
 def load_demos(task_ids: list[str], cfg: TrainConfig) -> dict[str, toy_env.Demos]:
-    """Expert demos per task, cached under demos_cache/ (re-made when the task code changes)."""
+    """Expert demos per task, cached under the project's demos_cache/ (re-made when the task code
+    changes)."""
     out, size = {}, cfg.model.image_size
     for task_id in task_ids:
         name, lag = toy_env.TASKS[task_id].name, cfg.task_cue_lag(task_id)
-        path = os.path.join("demos_cache", f"{name}-n{cfg.n_demos}-s{cfg.seed}-{size}px-p{cfg.demo_perturb}"
+        path = os.path.join(DEMOS_CACHE, f"{name}-n{cfg.n_demos}-s{cfg.seed}-{size}px-p{cfg.demo_perturb}"
                             + (f"-lag{lag}" if lag != 1 else "") + ".npz")
         out[task_id] = toy_env.collect_demos(task_id, cfg.n_demos, cfg.seed, size, path=path,
                                              perturb=cfg.demo_perturb, cue_lag=lag)

@@ -519,3 +519,23 @@ def test_readme_per_seed_lag_sweep_lines_are_the_committed_records():
         for lag, value in zip(table.cue_lags, values.split(" / ")):
             rec = pt.select(committed_records(), row=labels[label], group=table.groups[0], cue_lag=lag, seed=12)
             assert len(rec) == 1 and f"{rec[0]['success_rate']:.2f}" == value, (label, lag)
+
+
+def test_a_policy_trained_once_and_run_at_r_gives_what_training_and_running_at_r_gave(tmp_path):
+    """The suite trains each policy once (at spec.TRAIN_REPLAN, no evaluation) and evaluates the
+    stored policy at each job's r; the records made before (trained and evaluated at r in one
+    train_toy.run) count for it only if the two give the same numbers: they do, bit for bit."""
+    suite = pt.Suite(str(tmp_path / "out"), str(tmp_path / "runs"), **FAST_SUITE)
+    job = pt.Job("intent", pt.FAST_GROUP, 1, 2, 10)
+    cfg = pt.jobs.job_cfg(job, suite, str(tmp_path / "at_r"))
+    before = {r["task"]: r for r in tt.run(dataclasses.replace(cfg, stage_cache=""))}  # the way records were made
+    tjob = pt.jobs.training_job(job)
+    folder = str(tmp_path / "once")
+    pt.jobs.train(pt.jobs._training_cfg(tjob, suite, folder))
+    after = pt.jobs.evaluate(job, suite, folder, pt.Keys(suite.out), "key")
+    skip = ("eval_seconds", "train_seconds", "code_version", "config", "cue_lag")
+    for r in after:
+        old = before[r["task"]]
+        assert old["cue_lag"] == r["task_cue_lag"] and r["mean_steps"] > 0
+        assert run_utils.nan_to_null({k: v for k, v in old.items() if k not in skip}) == \
+            run_utils.nan_to_null({k: r[k] for k in old if k not in skip})

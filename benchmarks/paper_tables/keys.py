@@ -77,12 +77,12 @@ def versions() -> dict:
 
 
 def source_hash() -> str:
-    """The code that can change a number of the suite: train_toy's code version (tasks, model,
-    training, evaluation), the seeding block, and the suite's own job and key code."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    return _h(KEY_EPOCH, train_toy.code_version(),
-              run_utils.code_hash([run_utils.__file__, os.path.join(here, "spec.py"),
-                                   os.path.join(here, "fingerprint.py"), __file__]))
+    """The code whose fingerprints are measured: train_toy's code version (tasks, model,
+    training, evaluation), the plumbing it calls (seeding, atomic writes) and the fingerprint
+    run itself. The suite's own settings (``spec.job_config``) and key code (this file) are
+    not in it: they enter every key directly, so a change there gives other keys without a
+    new measurement."""
+    return _h(KEY_EPOCH, train_toy.code_version(), run_utils.code_hash([run_utils.__file__, fingerprint.__file__]))
 
 
 def unit_name(row: str, family: str) -> str:
@@ -174,15 +174,14 @@ class Keys:
         found = [units.get(unit_name(*u)) for u in job_units(job)]
         return None if any(d is None for d in found) else found
 
-    def train_key(self, job: spec.Job, cfg, source: str | None = None, threads=None, lib=None) -> str | None:
+    def train_key(self, job: spec.Job, cfg, source: str | None = None) -> str | None:
         """The train key of ``job`` (its ``cfg``) under ``source``'s digests (default: this code's);
         None where the ledger has none."""
         digests = self.digests(source or self.source, job)
         if digests is None:
             return None
         tokens = [[d["demos"], d["context"], d["history"], d["train"]] for d in digests]
-        return _h("train", fingerprint.settings_of(cfg)["train"], cfg.threads if threads is None else threads,
-                  lib or self.versions, tokens)
+        return _h("train", fingerprint.settings_of(cfg)["train"], cfg.threads, self.versions, tokens)
 
     def eval_key(self, job: spec.Job, cfg, train_key: str | None, source: str | None = None) -> str | None:
         digests = self.digests(source or self.source, job)
