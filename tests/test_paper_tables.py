@@ -255,6 +255,10 @@ def test_fast_mode_runs_every_table_and_a_second_run_reruns_nothing(tmp_path, mo
     assert {r["replan"] for r in records} == {4, 6} and {r["cue_lag"] for r in records} == {0, 1}
     assert all(np.isfinite(r["success_rate"]) and "icc_l2_xy_mean" in r and "p_switch_by_m" in r for r in records)
     assert all(r["threads"] == 1 and r["eval_key"] == r["stage_keys"]["eval"] for r in records)
+    assert all({"demos", "context", "train", "eval"} <= set(r["stage_keys"]) for r in records)
+    assert {r["row"] for r in records if "history" in r["stage_keys"]} == {
+        row for row in {r["row"] for r in records} if pt.ROWS[row].variant in ("intent", "oracle")
+        or dict(pt.ROWS[row].model).get("memory_entries") == "history"}  # the rows that pretrain a g_phi
     # the replan table's r = 4 and r = 6 jobs read one training
     r4, r6 = (next(r for r in records if r["row"] == "intent" and r["group"] == pt.FAST_GROUP and r["cue_lag"] == 1
                    and r["replan"] == r_) for r_ in (4, 6))

@@ -199,7 +199,8 @@ def evaluate(job: spec.Job, suite: Suite, folder: str, keys: Keys, train_key: st
     policy = ivm.IntentVLAPolicy.from_pretrained(os.path.join(folder, variant))
     policy.config = dataclasses.replace(policy.config, n_action_steps=job.replan)
     log = read_json(os.path.join(folder, variant, "train_log.json"))
-    stage = {**log.get("stage_keys", {}), "train": train_key, "eval": keys.eval_key(job, cfg, train_key)}
+    stage = {"demos": demos_key(cfg), **log.get("stage_keys", {}), "train": train_key,
+             "eval": keys.eval_key(job, cfg, train_key)}
     out = []
     for r in train_toy.evaluation_records(cfg, variant, policy, log):
         rec = {k: v for k, v in r.items() if k != "config"}
@@ -209,6 +210,14 @@ def evaluate(job: spec.Job, suite: Suite, folder: str, keys: Keys, train_key: st
                    threads=cfg.threads, versions=keys.versions, source=keys.source)
         out.append(rec)
     return out
+
+
+def demos_key(cfg: train_toy.TrainConfig) -> str:
+    """The key of a job's demos: what ``toy_env.collect_demos`` caches them under (the tasks, their
+    number, seed, image size, perturbation and cue lags, and the task code)."""
+    import toy_env
+    return _h("demos", [(t, cfg.task_cue_lag(t)) for t in cfg.task_ids()], cfg.n_demos, cfg.seed,
+              cfg.model.image_size, cfg.demo_perturb, toy_env._source_hash())
 
 
 def _steps_per_s(steps: int, log: dict) -> float:
