@@ -48,8 +48,11 @@ def mutated_tree(tmp_path, name: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def this_code():
-    return keys.measure(UNITS)
+def this_code(tmp_path_factory):
+    """This code's digests of the units (measured once on this machine, then read back)."""
+    found = keys.Keys(str(tmp_path_factory.mktemp("ledger")))
+    found.ensure([spec.Job(row, spec.FAST_GROUP, 0, 4, 10) for row, _ in UNITS])
+    return {keys.unit_name(*u): found.known[found.entry(found.source)]["units"][keys.unit_name(*u)] for u in UNITS}
 
 
 def differing(a: dict, b: dict) -> dict:

@@ -111,10 +111,12 @@ def main(argv=None) -> None:
         stored = read_json(efficiency_path) if os.path.exists(efficiency_path) else None
         return {"key": None, "rows": stored} if isinstance(stored, list) else stored
 
-    def publish(_result=None) -> list[str]:
+    def publish(_result=None, figures: bool = False) -> list[str]:
         rows = (efficiency() or {}).get("rows")
-        return render_all(tables, args.tables, every, suite, command, rows if "efficiency" in args.tables else None)
+        return render_all(tables, args.tables, every, suite, command, rows if "efficiency" in args.tables else None,
+                          figures)
 
+    # after each unit the tables; the figures once, at the end
     results = jobs_mod.run_units(to_run, suite, args.workers, publish, args.scheduler, args.engine) if to_run else []
     left = [r["left"] for r in results if r["left"]]
     # A process running part of the jobs measures no latency: another may still be training beside it.
@@ -123,14 +125,14 @@ def main(argv=None) -> None:
     if ("efficiency" in args.tables and not args.render and not args.groups and not args.rows
             and (efficiency() or {}).get("key") != wanted):
         write_json(efficiency_path, {"key": wanted, "rows": jobs_mod.run_efficiency(args.fast)})
-    files = publish()
+    files = publish(figures=True)
     for why in left:
         print(f"left to another process: {why}")
     print(f"\n{len(to_run)} jobs in {(time.time() - t0) / 60:.1f} min; written: {', '.join(files)}")
 
 
-def render_all(tables: dict, names, every, suite, command: str, efficiency) -> list[str]:
-    """The tables and figures from the records that count for the tables' jobs, holding
+def render_all(tables: dict, names, every, suite, command: str, efficiency, figures: bool) -> list[str]:
+    """The tables (and the figures) from the records that count for the tables' jobs, holding
     ``<out>/.render.lock`` so that processes sharing one --out write one at a time."""
     with FileLock(os.path.join(suite.out, ".render.lock")):
         keys, records = Keys(suite.out), RecordStore(suite.out).read()
@@ -140,4 +142,4 @@ def render_all(tables: dict, names, every, suite, command: str, efficiency) -> l
         names_shown = {(r["row"], r["group"], r["cue_lag"], r["replan"], r["seed"]) for r in shown}
         seconds = {job.name(): kept.get(job.name()) for job in every
                    if (job.row, job.group, job.cue_lag, job.replan, job.seed) in names_shown}
-        return write_outputs(shown, efficiency, tables, names, command, seconds, suite.out)
+        return write_outputs(shown, efficiency, tables, names, command, seconds, suite.out, figures)

@@ -269,9 +269,10 @@ def plot_figures(records, out: str, tables: dict) -> list[str]:
     return written
 
 
-def write_outputs(records, efficiency, tables: dict, names, command: str, job_seconds: dict, out: str) -> list[str]:
-    """``<out>/tables.md`` and the figures, from ``records``; returns the files written."""
+def write_outputs(records, efficiency, tables: dict, names, command: str, job_seconds: dict, out: str,
+                  figures: bool = True) -> list[str]:
+    """``<out>/tables.md`` and (with ``figures``) the figures, from ``records``; returns the files written."""
     path = os.path.join(out, "tables.md")
     text = render(records, efficiency, tables, names, command, job_seconds) + "\n"
     atomic_write(path, lambda f: f.write(text.encode()))
-    return [path] + plot_figures(records, out, tables)
+    return [path] + (plot_figures(records, out, tables) if figures else [])
