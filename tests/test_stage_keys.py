@@ -6,8 +6,8 @@ to this code's:
 
 * a no-op edit of the memory reader (a refactor: same numbers) leaves every digest, and so
   every key, as it was: nothing would run again;
-* an edit that changes the memory reader's numbers changes the memory row's train digest and
-  no other row's: its jobs, and only they, get new keys;
+* an edit that changes the memory reader's numbers changes the memory rows' train digests and
+  no other row's: their jobs, and only they, get new keys;
 * an edit of the q_psi pretraining changes every row's digests: every job runs again.
 
 The end-to-end version (the suite run, the code edited, the suite run again: which jobs ran) is
@@ -80,8 +80,9 @@ def test_an_edit_of_the_q_psi_pretraining_changes_every_row(tmp_path, this_code)
 @pytest.mark.slow
 def test_the_suite_reruns_the_memory_rows_only_after_an_edit_of_the_memory_reader(tmp_path):
     """The main table in FAST mode run in a copy of the project; the memory reader's numbers
-    edited there; the same command again: new records for the memory row's job only, every
-    other record as it was (its train_seconds too), the memory row's old record kept and marked.
+    edited there; the same command again: new records for the two memory rows' jobs only (both
+    banks read through it), every other record as it was (its train_seconds too), the memory
+    rows' old records kept and marked.
     A few minutes (the table's fingerprints twice, its jobs, then one job)."""
     tree = mutated_tree(tmp_path, "memory reader, no-op")  # any copy; the real edit comes below
     out = str(tmp_path / "out")
@@ -94,6 +95,7 @@ def test_the_suite_reruns_the_memory_rows_only_after_an_edit_of_the_memory_reade
     open(path, "w").write(text.replace(MUTATIONS["memory reader, no-op"][2], MUTATIONS["memory reader, numbers"][2]))
     subprocess.run(cmd, cwd=tree, env=env, check=True, capture_output=True)
     after = json.load(open(os.path.join(out, "records.json")))
-    assert after[: len(before)] == [{**r, "replaced_by": after[-1]["eval_key"]} if r["row"] == "memory" else r
-                                    for r in before]
-    assert [r["row"] for r in after[len(before):]] == ["memory"] * len(spec.group_tasks(spec.FAST_GROUP))
+    memory = {row for row in spec.TABLES["main"].rows if spec.ROWS[row].variant == "memory"}  # both banks read it
+    new = {r["row"]: r["eval_key"] for r in after[len(before):]}
+    assert sorted(new) == sorted(memory) and len(after) == len(before) + len(memory)
+    assert after[: len(before)] == [{**r, "replaced_by": new[r["row"]]} if r["row"] in memory else r for r in before]
