@@ -1,4 +1,4 @@
-"""benchmarks/suite_cost.py: the README's cost lines are what it prints from the committed records."""
+"""The README's benchmark numbers: suite_cost's lines and bench_flops's table are what they print (kept)."""
 import os
 
 from benchmarks import suite_cost
@@ -14,3 +14,14 @@ def test_readme_cost_lines_are_what_the_benchmark_prints(capsys):
         assert len(lines) == 5
         for line in lines:
             assert line in readme, line
+
+
+def test_readme_flops_table_is_the_committed_benchmark_output():
+    """The README's FLOP/s table is bench_flops.py's output kept in results/bench_flops.md, line for line."""
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    kept = open(os.path.join(ROOT, "results", "bench_flops.md")).read()
+    start = readme.index("The training step against this CPU's limit")
+    block = readme[readme.index("```\n", start) + 4: readme.index("\n```", readme.index("```\n", start) + 4)]
+    assert len(block.splitlines()) > 20
+    for line in block.splitlines():
+        assert line in kept, line
