@@ -591,19 +591,20 @@ def stage_key(name: str, module: torch.nn.Module, table: dict, columns, settings
     return h.hexdigest()[:16]
 
 
-def cached_stage(cfg: TrainConfig, name: str, key: str, compute) -> tuple[dict, float]:
-    """``compute()`` -> (state dict, seconds), or what a run with the same key stored under
-    ``cfg.stage_cache`` (written atomically; read without unpickling code)."""
+def cached_stage(cfg: TrainConfig, name: str, key: str, compute) -> tuple[dict, float, dict]:
+    """``compute()`` -> (state dict, seconds, gradients left on the module's parameters), or what
+    a run with the same key stored under ``cfg.stage_cache`` (written atomically; read without
+    unpickling code)."""
     if not cfg.stage_cache:
         return compute()
     path = os.path.join(cfg.stage_cache, name, f"{key}.pt")
     if os.path.exists(path):
         stored = torch.load(path, weights_only=True)
-        return stored["state"], float(stored["seconds"])
-    state, seconds = compute()
+        return stored["state"], float(stored["seconds"]), stored["grads"]
+    state, seconds, grads = compute()
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    atomic_write(path, lambda f: torch.save({"state": state, "seconds": seconds}, f))
-    return state, seconds
+    atomic_write(path, lambda f: torch.save({"state": state, "seconds": seconds, "grads": grads}, f))
+    return state, seconds, grads
 
 
 def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, float, str]:
@@ -624,12 +625,12 @@ def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, flo
                 print(f"context encoder pretrained on geometry in {out['seconds']:.1f}s "
                       f"({cfg.context_pretrain_steps} steps, loss {out['loss'][0]:.3f} -> "
                       f"{np.mean(out['loss'][-20:]):.3f}); every variant starts from it")
-                return donor.model.context_encoder.state_dict(), out["seconds"]
+                return donor.model.context_encoder.state_dict(), out["seconds"], {}
 
             settings = _pretraining_settings(donor.config, cfg.context_pretrain_steps, cfg.seed,
                                              type(donor.model.context_encoder).__name__, leave_out=("history_",))
             key_c = stage_key("context", donor.model.context_encoder, table, ("images", "geometry"), settings)
-            _PRETRAINED_CONTEXT[key] = (*cached_stage(cfg, "context", key_c, compute), key_c)
+            _PRETRAINED_CONTEXT[key] = (*cached_stage(cfg, "context", key_c, compute)[:2], key_c)
     return _PRETRAINED_CONTEXT[key]
 
 
@@ -652,14 +653,21 @@ def pretrain_encoders(policy: ivm.IntentVLAPolicy, variant: str, cfg: TrainConfi
                                      window_steps=cfg.history_pretrain_window_steps)
             print(f"[{variant}] history encoder pretrained on geometry in {time.time() - t0:.1f}s "
                   "(no intent labels), then frozen")
-            return enc.state_dict(), time.time() - t0
+            grads = {n: p.grad for n, p in enc.named_parameters() if p.grad is not None}
+            return enc.state_dict(), time.time() - t0, grads
 
         settings = _pretraining_settings(enc.config, cfg.history_pretrain_frame_steps,
                                          cfg.history_pretrain_window_steps, cfg.seed, type(enc).__name__)
         key = stage_key("history", enc, table, ("images", "geometry", "episode", "step"), settings)
-        state, log["pretrain_seconds"] = cached_stage(cfg, "history", key, compute)
+        state, log["pretrain_seconds"], grads = cached_stage(cfg, "history", key, compute)
         enc.load_state_dict(state)  # a no-op where it was just computed
         enc.requires_grad_(not enc.config.freeze_history_encoder)
+        # The pretraining leaves its last gradients on g_phi's parameters, and the training's
+        # gradient clipping reads every parameter's gradient (a frozen g_phi is in no optimiser
+        # and keeps them): a run that reads the stage restores them, so that it trains as one
+        # that computed it, bit for bit. Clearing them would change every history row's numbers.
+        for n, p in enc.named_parameters():
+            p.grad = grads[n].clone() if n in grads else None
         log["stage_keys"] = {**log.get("stage_keys", {}), "history": key}
 
 

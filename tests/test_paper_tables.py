@@ -543,3 +543,25 @@ def test_a_policy_trained_once_and_run_at_r_gives_what_training_and_running_at_r
         assert old["cue_lag"] == r["task_cue_lag"] and r["mean_steps"] > 0
         assert run_utils.nan_to_null({k: v for k, v in old.items() if k not in skip}) == \
             run_utils.nan_to_null({k: r[k] for k in old if k not in skip})
+
+
+def test_a_pretraining_read_from_the_stage_cache_trains_the_same_policy_as_one_computed(tmp_path):
+    """The q_psi and g_phi pretrainings shared through the stage cache: a run that reads them
+    (computed by another run with the same keys) ends with the same weights, bit for bit, as
+    one that computes them itself; the keys are kept in the training log."""
+    cfg = dataclasses.replace(pt.job_config(pt.Job("intent", pt.FAST_GROUP, 1, 4, 10), 2, 0, 1, fast=True),
+                              stage_cache=str(tmp_path / "stages"))
+    logs = []
+    for name in ("computes", "reads"):
+        tt._PRETRAINED_CONTEXT.clear()  # another process: nothing kept in memory
+        tt.run(dataclasses.replace(cfg, out=str(tmp_path / name)))
+        logs.append(json.load(open(tmp_path / name / "intent" / "train_log.json")))
+    assert sorted(os.listdir(tmp_path / "stages")) == ["context", "history"]
+    assert logs[0]["stage_keys"] == logs[1]["stage_keys"] and set(logs[0]["stage_keys"]) == {"context", "history"}
+    tt._PRETRAINED_CONTEXT.clear()
+    tt.run(dataclasses.replace(cfg, out=str(tmp_path / "alone"), stage_cache=""))
+    weights = [torch.load(tmp_path / name / "intent" / "model.pt", weights_only=True)
+               for name in ("computes", "reads", "alone")]
+    for other in weights[1:]:
+        assert weights[0].keys() == other.keys()
+        assert all(torch.equal(weights[0][k], other[k]) for k in weights[0])
