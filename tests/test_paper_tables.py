@@ -431,6 +431,25 @@ def test_a_resumed_trainings_time_adds_up_over_its_parts(tmp_path, monkeypatch):
         pt.jobs.train(cfg)
 
 
+def test_a_damaged_training_folder_is_refused_in_one_line_before_any_work(tmp_path, encoder_run, monkeypatch, capsys):
+    """A training folder whose run.json holds other settings than its key says stops the command
+    before any job runs, with one line naming --runs (exit 2), not a traceback mid-way."""
+    out, runs = fresh_copy(tmp_path, encoder_run), str(tmp_path / "runs")
+    json.dump([], open(os.path.join(out, "records.json"), "w"))
+    suite = pt.Suite(out, runs, **FAST_SUITE)
+    job = pt.jobs.training_job(pt.Job("intent", pt.FAST_GROUP, 0, 4, pt.SUITE_SEEDS[0]))
+    folder = pt.jobs.train_folder(job, suite, pt.Keys(out).train_key(job, pt.jobs.job_cfg(job, suite)))
+    os.makedirs(folder)
+    settings = tt.run_fingerprint(pt.jobs._training_cfg(job, suite, folder))
+    json.dump({"settings": {**settings, "steps": 3}, "finished": False}, open(os.path.join(folder, "run.json"), "w"))
+    monkeypatch.setattr(pt.jobs, "run_units", no_work)
+    with pytest.raises(SystemExit) as stop:
+        pt.main(["--fast", "--out", out, "--runs", runs, "--tables", "encoder", "--threads", "1"])
+    err = capsys.readouterr().err.strip()
+    assert stop.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "not the training its name says" in err and "another --runs" in err
+
+
 def test_a_training_another_process_holds_is_left_to_it(tmp_path, monkeypatch, encoder_run):
     """Processes may share one --out and --runs: a training whose folder another live process
     has locked (its pid and start time) is left to it; a lock naming a live pid with another

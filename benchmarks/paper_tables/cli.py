@@ -99,6 +99,7 @@ def main(argv=None) -> None:
     records = RecordStore(args.out).read()  # a bad records file is refused before any work
     to_run = [] if args.render else jobs_to_run(tables, args.seeds, args.groups, args.rows)
     to_run = [job for job in to_run if not jobs_mod.counted(job, suite, keys, records)]
+    jobs_mod.check_training_folders(to_run, suite, keys)  # a damaged run folder is refused before any work
     t0 = time.time()
     print(f"{len(every)} jobs in the tables; {len(to_run)} to run (the others count already), "
           f"{args.workers} worker(s) of {threads} torch thread(s)", flush=True)

@@ -150,14 +150,28 @@ def run_unit(jobs: list, suite: dict) -> dict:
     return {"ran": ran, "left": ""}
 
 
+def check_training_folder(cfg: train_toy.TrainConfig) -> None:
+    """Refuse a training folder that holds a run of other settings than its name (its train key)
+    says: only a hand-made or damaged one can."""
+    other = os.path.exists(os.path.join(cfg.out, "run.json")) and train_toy.run_folder_mismatch(cfg, False)
+    if other:
+        raise ValueError(f"{cfg.out}: not the training its name says ({other.split('; accepted')[0]}); accepted: "
+                         "that folder removed, or another --runs")
+
+
+def check_training_folders(jobs: list, suite: Suite, keys: Keys) -> None:
+    """``check_training_folder`` for the training of every unit of ``jobs``, before any work."""
+    for unit in units_of(jobs):
+        tjob = training_job(unit[0])
+        check_training_folder(_training_cfg(tjob, suite, train_folder(tjob, suite, keys.train_key(
+            tjob, job_cfg(tjob, suite)))))
+
+
 def train(cfg: train_toy.TrainConfig) -> float:
     """Train (train_toy, no evaluation) into ``cfg.out``, resumed if it stopped part-way; returns
     the training's wall seconds over all its parts, also kept in the folder (written again at
     each checkpoint, so a job killed outright keeps the time its resume does not redo)."""
-    other = os.path.exists(os.path.join(cfg.out, "run.json")) and train_toy.run_folder_mismatch(cfg, False)
-    if other:  # a folder is named by its train key: only a hand-made or damaged one holds other settings
-        raise ValueError(f"{cfg.out}: not the training its name says ({other.split('; accepted')[0]}); accepted: "
-                         "that folder removed, or another --runs")
+    check_training_folder(cfg)
     partial = os.path.exists(os.path.join(cfg.out, "run.json"))
     path = os.path.join(cfg.out, TRAIN_SECONDS_FILE)
     before = read_json(path)["seconds"] if partial and os.path.exists(path) else 0.0
