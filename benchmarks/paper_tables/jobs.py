@@ -34,8 +34,7 @@ import train_toy
 from run_utils import FileLock, RunLock, read_json, write_json
 
 from . import spec
-from .keys import Keys, _h
-from .fingerprint import settings_of
+from .keys import Keys, config_hash, key_of
 from .records import RecordStore, job_of
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -72,9 +71,13 @@ def training_job(job: spec.Job) -> spec.Job:
     return dataclasses.replace(job, replan=spec.TRAIN_REPLAN)
 
 
-def train_folder(job: spec.Job, suite: Suite, train_key: str) -> str:
+def training_of(job: spec.Job, suite: Suite, keys: Keys) -> tuple[spec.Job, str | None, str]:
+    """The training ``job`` reads: its job (at the training's r), its train key under this code
+    and its run folder, ``<runs>/train/<name>-<train key>``."""
+    tjob = training_job(job)
+    key = keys.train_key(tjob, job_cfg(tjob, suite))
     lag = "bench" if job.cue_lag == 0 else str(job.cue_lag)
-    return os.path.join(suite.runs, "train", f"seed{job.seed}-{job.group}-lag{lag}-{job.row}-{train_key}")
+    return tjob, key, os.path.join(suite.runs, "train", f"seed{job.seed}-{job.group}-lag{lag}-{job.row}-{key}")
 
 
 def counted(job: spec.Job, suite: Suite, keys: Keys, records: list[dict]) -> list[dict]:
@@ -84,10 +87,10 @@ def counted(job: spec.Job, suite: Suite, keys: Keys, records: list[dict]) -> lis
     want = keys.eval_key(job, cfg, keys.train_key(job, cfg))
     if want is None:
         return []
-    config_hash = _h(settings_of(cfg), cfg.threads)
+    wanted_hash = config_hash(cfg)
     mine = [r for r in records if job_of(r) == (job.row, job.group, job.cue_lag, job.replan, job.seed)
             and r["train_steps"] == cfg.steps and r["n_episodes"] == cfg.eval_episodes
-            and r.get("config_hash", config_hash) == config_hash]  # a record made before keys has none
+            and r.get("config_hash", wanted_hash) == wanted_hash]  # a record made before keys has none
     return [r for r in mine if keys.record_key(r, job, cfg) == want]
 
 
@@ -96,11 +99,10 @@ def trained_policy_dir(job: spec.Job, suite: Suite, keys: Keys | None = None) ->
     suite's thread count, else at any other from 1 to the cores (for a script that reads the
     policy, e.g. to trace it, any of them is this job's)."""
     keys = keys or Keys(suite.out)
-    tjob = training_job(job)
-    keys.ensure([tjob])
+    keys.ensure([training_job(job)])
     for threads in dict.fromkeys([suite.threads, *range(1, (os.cpu_count() or 1) + 1)]):
         at = dataclasses.replace(suite, threads=threads)
-        folder = train_folder(tjob, at, keys.train_key(tjob, job_cfg(tjob, at)))
+        tjob, _, folder = training_of(job, at, keys)
         if not train_toy.run_folder_mismatch(_training_cfg(tjob, at, folder)):
             return os.path.join(folder, spec.ROWS[job.row].variant)
     return None
@@ -125,9 +127,7 @@ def run_unit(jobs: list, suite: dict) -> dict:
     todo = [job for job in jobs if not counted(job, suite, keys, records)]
     if not todo:
         return {"ran": [], "left": ""}
-    tjob = training_job(todo[0])
-    train_key = keys.train_key(tjob, job_cfg(tjob, suite))
-    folder = train_folder(tjob, suite, train_key)
+    tjob, train_key, folder = training_of(todo[0], suite, keys)
     cfg = _training_cfg(tjob, suite, folder)
     train_seconds = 0.0
     if train_toy.run_folder_mismatch(cfg):  # not trained yet (or stopped part-way)
@@ -162,9 +162,8 @@ def check_training_folder(cfg: train_toy.TrainConfig) -> None:
 def check_training_folders(jobs: list, suite: Suite, keys: Keys) -> None:
     """``check_training_folder`` for the training of every unit of ``jobs``, before any work."""
     for unit in units_of(jobs):
-        tjob = training_job(unit[0])
-        check_training_folder(_training_cfg(tjob, suite, train_folder(tjob, suite, keys.train_key(
-            tjob, job_cfg(tjob, suite)))))
+        tjob, _, folder = training_of(unit[0], suite, keys)
+        check_training_folder(_training_cfg(tjob, suite, folder))
 
 
 def train(cfg: train_toy.TrainConfig) -> float:
@@ -220,7 +219,7 @@ def evaluate(job: spec.Job, suite: Suite, folder: str, keys: Keys, train_key: st
         rec = {k: v for k, v in r.items() if k != "config"}
         rec.update(row=job.row, group=job.group, cue_lag=job.cue_lag, task_cue_lag=r.get("cue_lag"),
                    replan=job.replan, train_steps=cfg.steps, train_steps_per_s=_steps_per_s(cfg.steps, log),
-                   eval_key=stage["eval"], stage_keys=stage, config_hash=_h(settings_of(cfg), cfg.threads),
+                   eval_key=stage["eval"], stage_keys=stage, config_hash=config_hash(cfg),
                    threads=cfg.threads, versions=keys.versions, source=keys.source)
         out.append(rec)
     return out
@@ -230,7 +229,7 @@ def demos_key(cfg: train_toy.TrainConfig) -> str:
     """The key of a job's demos: what ``toy_env.collect_demos`` caches them under (the tasks, their
     number, seed, image size, perturbation and cue lags, and the task code)."""
     import toy_env
-    return _h("demos", [(t, cfg.task_cue_lag(t)) for t in cfg.task_ids()], cfg.n_demos, cfg.seed,
+    return key_of("demos", [(t, cfg.task_cue_lag(t)) for t in cfg.task_ids()], cfg.n_demos, cfg.seed,
               cfg.model.image_size, cfg.demo_perturb, toy_env._source_hash())
 
 
@@ -291,7 +290,7 @@ def efficiency_calls(fast: bool) -> int:
 def efficiency_key(fast: bool, keys: Keys) -> str:
     """The efficiency table's key: the model and benchmark code, the calls timed, the versions."""
     from run_utils import code_hash
-    return _h("efficiency", code_hash([ivm.__file__, os.path.join(ROOT, "benchmarks", "bench_model.py")]),
+    return key_of("efficiency", code_hash([ivm.__file__, os.path.join(ROOT, "benchmarks", "bench_model.py")]),
               efficiency_calls(fast), keys.versions)
 
 

@@ -62,8 +62,15 @@ LEDGER_FILE = "fingerprints.json"
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def _h(*parts) -> str:
+def key_of(*parts) -> str:
+    """A short key: the sha256 of ``parts`` as JSON."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def config_hash(cfg) -> str:
+    """The hash of a job's resolved configuration: its settings (``fingerprint.settings_of``)
+    and its thread count."""
+    return key_of(fingerprint.settings_of(cfg), cfg.threads)
 
 
 def versions() -> dict:
@@ -82,7 +89,7 @@ def source_hash() -> str:
     run itself. The suite's own settings (``spec.job_config``) and key code (this file) are
     not in it: they enter every key directly, so a change there gives other keys without a
     new measurement."""
-    return _h(KEY_EPOCH, train_toy.code_version(), run_utils.code_hash([run_utils.__file__, fingerprint.__file__]))
+    return key_of(KEY_EPOCH, train_toy.code_version(), run_utils.code_hash([run_utils.__file__, fingerprint.__file__]))
 
 
 def unit_name(row: str, family: str) -> str:
@@ -153,7 +160,7 @@ class Keys:
         self.known = self.ledger.read()
 
     def entry(self, source: str) -> str:
-        return f"{source}|{_h(self.versions)}"
+        return f"{source}|{key_of(self.versions)}"
 
     def ensure(self, jobs) -> None:
         """Fingerprint the units of ``jobs`` that the ledger lacks for this source (taken from
@@ -181,13 +188,13 @@ class Keys:
         if digests is None:
             return None
         tokens = [[d["demos"], d["context"], d["history"], d["train"]] for d in digests]
-        return _h("train", fingerprint.settings_of(cfg)["train"], cfg.threads, self.versions, tokens)
+        return key_of("train", fingerprint.settings_of(cfg)["train"], cfg.threads, self.versions, tokens)
 
     def eval_key(self, job: spec.Job, cfg, train_key: str | None, source: str | None = None) -> str | None:
         digests = self.digests(source or self.source, job)
         if digests is None or train_key is None:
             return None
-        return _h("eval", fingerprint.settings_of(cfg)["eval"], train_key, [d["eval"] for d in digests])
+        return key_of("eval", fingerprint.settings_of(cfg)["eval"], train_key, [d["eval"] for d in digests])
 
     def record_key(self, record: dict, job: spec.Job, cfg) -> str | None:
         """The eval key a stored record was made under: its own, or for a record made before stage
