@@ -104,9 +104,8 @@ class RecordStore:
                                          f"{records[i]['success_rate']}, a new one with the same keys "
                                          f"{r['success_rate']}; accepted: the same numbers for the same keys")
                     continue
-                for old in records:
-                    if (job_of(old), old["task"], old["train_steps"], old["n_episodes"]) == \
-                            (job_of(r), r["task"], r["train_steps"], r["n_episodes"]) and "replaced_by" not in old:
+                for old in records:  # the same job, task and sizes, other keys
+                    if identity(old)[:-1] == identity(r)[:-1] and "replaced_by" not in old:
                         old["replaced_by"] = r.get("eval_key")
                 at[identity(r)] = len(records)
                 records.append(r)
