@@ -581,8 +581,11 @@ def _pretraining_settings(config: ivm.IntentVLAConfig, *steps, leave_out=()) -> 
 def stage_key(name: str, module: torch.nn.Module, table: dict, columns, settings) -> str:
     """The key of a pretraining's output: the code that computes it (``code_version``), the
     module's initial weights, its inputs (``columns`` of the demo table) and its settings. Two
-    runs with equal keys compute the same weights, so one computes them and both use them."""
-    h = hashlib.sha256(json.dumps([name, code_version(), settings], sort_keys=True).encode())
+    runs with equal keys compute the same weights, so one computes them and both use them.
+    The torch thread count is part of it: kernels sum in another order at another count, and
+    the weights differ bit for bit (a training at 2 threads must not read a 1-thread stage)."""
+    h = hashlib.sha256(json.dumps([name, code_version(), settings, torch.get_num_threads()],
+                                  sort_keys=True).encode())
     for k, v in sorted(module.state_dict().items()):
         h.update(k.encode())
         h.update(v.detach().cpu().contiguous().numpy().tobytes())

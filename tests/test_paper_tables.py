@@ -110,18 +110,66 @@ def test_claims_say_reproduces_or_not_with_the_numbers():
     assert "not measured yet" in pt.main_claims([], pt.TABLES["main"])[0]
 
 
+def side(p, episodes, seeds=1, spread=None, cells=1):
+    return pt.Side((p,) * cells, seeds, episodes, spread)
+
+
 def test_claims_weigh_each_gap_against_two_binomial_standard_errors():
     # 0.5 and 0.4 on 100 episodes each: band = 2 sqrt(0.25/100 + 0.24/100) = 0.14 > 0.1
-    assert pt.noise((0.5, 100), (0.4, 100)) == pytest.approx(0.14)
-    assert pt.check_relations([((0.5, 100), ">", (0.4, 100))])[0] == pt.NOISE
-    assert pt.check_relations([((0.5, 400), ">", (0.4, 400))]) == (True, "noise band ±0.07")
-    assert pt.check_relations([((0.4, 400), ">", (0.5, 400))])[0] is False
-    assert pt.check_relations([((0.4, 400), ">=", (0.45, 400))])[0] is True  # "at or above": a tie holds
-    assert pt.check_relations([((0.4, 400), "~", (0.5, 400))])[0] is False
-    chain = [((0.5, 400), ">", (0.2, 400)), ((0.55, 400), ">", (0.5, 400))]  # second gap within noise
-    assert pt.check_relations(chain) == (pt.NOISE, "noise bands ±0.06, ±0.07")  # 2 sqrt(0.41/400) = 0.064
-    assert pt.check_relations([((float("nan"), 0), ">", (0.5, 400))])[0] is None
+    assert pt.noise(side(0.5, 100), side(0.4, 100)) == pytest.approx(0.14)
+    assert pt.check_relations([(side(0.5, 100), ">", side(0.4, 100))])[0] == pt.NOISE
+    assert pt.check_relations([(side(0.5, 400), ">", side(0.4, 400))]) == (True, "noise band ±0.07 (binomial)")
+    assert pt.check_relations([(side(0.4, 400), ">", side(0.5, 400))])[0] is False
+    assert pt.check_relations([(side(0.4, 400), ">=", side(0.45, 400))])[0] is True  # "at or above": a tie holds
+    assert pt.check_relations([(side(0.4, 400), "~", side(0.5, 400))])[0] is False
+    chain = [(side(0.5, 400), ">", side(0.2, 400)), (side(0.55, 400), ">", side(0.5, 400))]  # second within noise
+    assert pt.check_relations(chain) == (pt.NOISE, "noise bands ±0.06 (binomial), ±0.07 (binomial)")
+    assert pt.check_relations([(pt.Side((), 0, 0), ">", side(0.5, 400))])[0] is None
     assert "**within noise, not resolved**" in pt.verdict(pt.NOISE, "c", "n")
+
+
+def test_band_parts_add_the_binomial_and_the_seed_spread():
+    # one side: T = 2 cells at p = 0.5, S = 4 seeds, E = 50 episodes, c = 0.06
+    a = pt.Side((0.5, 0.5), 4, 50, 0.06)
+    binomial, seeds, total = pt.band_parts(a)
+    q_over = 2 * 0.25 / (2 ** 2 * 4)  # sum(q) / (T^2 S)
+    assert binomial == pytest.approx(2 * math.sqrt(q_over / 50))
+    assert seeds == pytest.approx(2 * math.sqrt(0.06 * q_over))
+    assert total == pytest.approx(math.hypot(binomial, seeds))
+    # more episodes shrink the binomial part only; more seeds shrink both as 1 / sqrt(S)
+    more_episodes = pt.band_parts(dataclasses.replace(a, episodes=5000))
+    assert more_episodes[1] == pytest.approx(seeds) and more_episodes[0] < binomial / 9
+    four_times_seeds = pt.band_parts(dataclasses.replace(a, seeds=16))
+    assert four_times_seeds == pytest.approx(tuple(x / 2 for x in (binomial, seeds, total)))
+    assert pt.band_parts(dataclasses.replace(a, spread=None))[1] == 0.0  # no spread known: binomial only
+    line = pt.check_relations([(a, ">", pt.Side((0.1, 0.1), 4, 50, 0.06))])[1]
+    assert line.startswith("noise band ±") and "(binomial ±" in line and ", seeds ±" in line
+
+
+def test_training_spread_recovers_a_known_spread_and_is_zero_for_pure_binomial_noise():
+    rng = np.random.default_rng(0)
+    def records(c):
+        out = []
+        for cell in range(300):
+            p = rng.uniform(0.2, 0.8)
+            for seed in range(3):
+                policy_p = np.clip(p + rng.normal(0, math.sqrt(c * p * (1 - p))), 0, 1)
+                out.append(record("intent", f"task{cell}", seed, rng.binomial(50, policy_p) / 50))
+        return out
+    assert pt.training_spread(records(0.0)) == pytest.approx(0.0, abs=0.01)
+    assert pt.training_spread(records(0.06)) == pytest.approx(0.06, abs=0.015)
+    assert pt.training_spread([record("intent", "t", 10, 0.5)]) is None  # one seed: not known
+    spreads = pt.training_spreads(records(0.06) + [record("oracle", "t", s, 0.9) for s in (1, 2)])
+    assert spreads["oracle"] == spreads[None]  # one cell of its own: the pooled spread stands in
+
+
+def test_seeds_for_a_band_scale_as_its_square():
+    a, b = pt.Side((0.5,) * 8, 3, 50, 0.06), pt.Side((0.3,) * 8, 3, 50, 0.06)
+    claim = pt.Claim("a above b", ((a, ">", b),), "")
+    band_at_one = pt.noise(*pt.resized(claim, 1, 50).relations[0][::2])
+    assert pt.seeds_for_band(claim, 50, 0.05) == math.ceil((band_at_one / 0.05) ** 2)
+    assert pt.seeds_for_band(claim, 50, band_at_one) == 1
+    assert pt.noise(*pt.resized(claim, 12, 50).relations[0][::2]) == pytest.approx(band_at_one / math.sqrt(12))
 
 
 def test_lag_sweep_claim_holds_a_window_above_frame_only_while_it_covers_the_lag_and_level_past_it():
@@ -141,17 +189,9 @@ def test_lag_sweep_claim_holds_a_window_above_frame_only_while_it_covers_the_lag
     assert all("not measured yet" in line for line in pt.lag_sweep_claims([], table))
 
 
-def test_noise_band_widens_with_the_spread_between_seeds():
-    binomial = pt.noise((0.5, 400), (0.5, 400))  # 2 sqrt(2 * 0.25 / 400) = 0.0707
-    assert binomial == pytest.approx(0.0707, abs=1e-4)
-    # per-seed means 0.3 and 0.7: var of the mean = 0.08 / 2 = 0.04 > 0.25 / 400
-    assert pt.noise((0.5, 400, [0.3, 0.7]), (0.5, 400)) == pytest.approx(2 * math.sqrt(0.04 + 0.25 / 400))
-    assert pt.noise((0.5, 400, [0.5]), (0.5, 400)) == pytest.approx(binomial)  # one seed: binomial only
-
-
 def test_a_tie_in_a_wide_band_is_not_evidence():
-    assert pt.check_relations([((0.5, 400), "~", (0.52, 400))])[0] is True  # band 0.07
-    assert pt.check_relations([((0.5, 50), "~", (0.52, 50))])[0] == pt.NOISE  # band 0.20
+    assert pt.check_relations([(side(0.5, 400), "~", side(0.52, 400))])[0] is True  # band 0.07
+    assert pt.check_relations([(side(0.5, 50), "~", side(0.52, 50))])[0] == pt.NOISE  # band 0.20
 
 
 def test_component_claim_names_the_failing_relation_by_its_numbers():

@@ -36,7 +36,8 @@ from .spec import (FAMILY_GROUPS, FAST_GROUP, FAST_SIZES, ROWS, SUITE_SEEDS, TAB
                    Table, group_tasks, job_config, jobs_of, jobs_to_run, reach, short)
 from .stats import (NOISE, TIE_BAND, cell, check_relations, claim_side, complete_seeds, family_claim,  # noqa: F401
                     lag_sweep_claims, main_claims, mean_of, mean_sd, noise, per_seed, pooled_side, select,
-                    seeds_note, table_records, verdict)
+                    seeds_note, table_records, verdict, Side, band_parts, training_spread, training_spreads, spread_terms,
+                    Claim, main_claim_list, family_claim_of, resized, seeds_for_band)
 from .render import (render, render_efficiency, render_grid, render_icc, render_lag_sweep, render_p_switch,  # noqa: F401
                      render_replan, settings_note)
 from .records import RecordStore  # noqa: F401

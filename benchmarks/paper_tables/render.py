@@ -12,8 +12,8 @@ import toy_env
 from run_utils import atomic_write
 
 from .spec import FAMILY_GROUPS, ROWS, TABLES, Table, group_tasks, short
-from .stats import (cell, family_claim, lag_sweep_claims, main_claims, per_seed, select, seeds_note,
-                    table_records, pooled)
+from .stats import (cell, family_claim, lag_sweep_claims, main_claims, per_seed, select, seeds_note, training_spreads,
+                    table_records, pooled, SPREAD_MIN_CELLS)
 
 def render_grid(records, table: Table, metric: str = "success_rate", by_task: bool = False) -> list[str]:
     """A markdown table: one line per row; a column per group (the average of its tasks) or,
@@ -51,13 +51,15 @@ def render(records: list[dict], efficiency: list[dict] | None, tables: dict, nam
     from ``records`` (those that count for the tables' jobs); ``job_seconds`` are the jobs'
     wall times (job name: seconds)."""
     timed = [v for v in job_seconds.values() if v is not None and math.isfinite(v)]
+    spreads = training_spreads(records)
     wall, untimed = sum(timed) / 60, len(job_seconds) - len(timed)
     out = ["# The paper's tables at toy scale", "",
            f"Rendered by `{command}` from the records that count for this code ({seeds_note(records)}; "
            f"{settings_note(records)}); "
            "cells are mean ± sd over seeds of the per-seed values (just the mean where one seed ran). "
            f"Wall time of the {len(timed)} jobs, one after another: {wall:.0f} min (demos, pretraining, "
-           f"training, evaluation){f'; {untimed} more finished jobs have no time kept' if untimed else ''}.", ""]
+           f"training, evaluation){f'; {untimed} more finished jobs have no time kept' if untimed else ''}.", "",
+           spread_note(spreads), ""]
     for name in names:
         if name in ("icc", "p_switch", "efficiency"):
             continue
@@ -68,16 +70,16 @@ def render(records: list[dict], efficiency: list[dict] | None, tables: dict, nam
             out += [f"Paper: {table.paper}.", ""]
         out += partly
         if name == "lag_sweep":
-            out += render_lag_sweep(recs, table)
+            out += render_lag_sweep(recs, table, spreads)
         elif name == "replan":
             out += render_replan(recs, table)
         else:
             out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
             if name == "main":
                 out += ["", "Per task:", ""] + render_grid(recs, table, by_task=True)
-                out += [""] + main_claims(recs, table) + [""] + render_cost_rows()
+                out += [""] + main_claims(recs, table, spreads) + [""] + render_cost_rows()
             else:
-                out += [""] + [family_claim(recs, table, name)]
+                out += [""] + [family_claim(recs, table, name, spreads)]
         out.append("")
     main_recs = table_records(records, tables["main"])[0] if "main" in tables else records
     if "icc" in names:  # both read the main table's jobs, on its complete seeds
@@ -96,7 +98,22 @@ def render_cost_rows() -> list[str]:
             "table."]
 
 
-def render_lag_sweep(recs, table: Table) -> list[str]:
+def spread_note(spreads: dict) -> str:
+    """How the claims weigh a gap: the two parts of its noise band, and each row's seed spread."""
+    if spreads.get(None) is None:
+        seeds = "no seed spread yet (one seed): bands are binomial only"
+    else:
+        rows = ", ".join(f"{ROWS[row].label} {c:.3f}" for row, c in sorted(spreads.items(), key=lambda kv: str(kv[0]))
+                         if row is not None)
+        seeds = (f"seeds: a new seed moves a cell of success p by sd sqrt(c p (1 - p)), c of each row from its own "
+                 f"cells run on two or more seeds ({rows}; pooled {spreads[None]:.3f}, for a row with fewer than "
+                 f"{SPREAD_MIN_CELLS} such cells)")
+    return ("Each claim weighs a gap against its noise band, two standard errors in two parts: binomial (the "
+            f"episodes; more of them shrink it) and {seeds} (only more seeds shrink it). What each part is, "
+            "measured, and the sizes it implies: [docs/noise.md](../../docs/noise.md).")
+
+
+def render_lag_sweep(recs, table: Table, spreads: dict | None = None) -> list[str]:
     group = table.groups[0]
     tasks = group_tasks(group)
     lags = [lag for lag in table.cue_lags]
@@ -106,7 +123,7 @@ def render_lag_sweep(recs, table: Table) -> list[str]:
     for row in table.rows:
         cells = [cell(per_seed(select(recs, row=row, cue_lag=lag), "success_rate", tasks)) for lag in lags]
         lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
-    return lines + [""] + lag_sweep_claims(recs, table) + ["", "Figure: `lag_sweep.png`."]
+    return lines + [""] + lag_sweep_claims(recs, table, spreads) + ["", "Figure: `lag_sweep.png`."]
 
 
 def render_replan(recs, table: Table) -> list[str]:

@@ -99,46 +99,136 @@ def verdict(ok, claim: str, numbers: str) -> str:
     return f"- {claim}: **{word}** ({numbers})"
 
 
-def noise(*sides) -> float:
-    """Two standard errors of a difference of success rates (the 'within noise' band). A side
-    is (rate, episodes) or (rate, episodes, per-seed rates): its variance is the binomial
-    p (1 - p) / n, or, where two or more seeds ran, the larger of that and the seed-to-seed
-    variance of the mean, sd^2 / seeds (separately trained policies differ more than 50
-    episodes of one policy do)."""
-    var = 0.0
-    for p, n, *seeds in sides:
-        if not math.isfinite(p):
+@dataclasses.dataclass(frozen=True)
+class Side:
+    """One side of a claim: a row's mean success over some cells (tasks, or tasks at cue lags),
+    each cell run on ``seeds`` seeds with ``episodes`` evaluation episodes per seed, and the
+    row's seed spread c (``training_spreads``; None: not known)."""
+
+    cell_means: tuple  # per cell, its success averaged over the seeds
+    seeds: int
+    episodes: float
+    spread: float | None = None
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.cell_means)) if self.cell_means else float("nan")
+
+
+SPREAD_MIN_CELLS = 8  # a row's own seed spread needs this many cells run on two or more seeds
+
+
+def spread_terms(records) -> tuple[float, float, int]:
+    """The sums behind ``training_spread``: (sum(s^2 - b), sum(m (1 - m) + s^2 / S), cells)."""
+    cells: dict = {}
+    for r in records:
+        cells.setdefault((r["row"], r["task"], r["cue_lag"], r["replan"]), []).append((r["success_rate"], r["n_episodes"]))
+    num = den = 0.0
+    used = 0
+    for runs in cells.values():
+        if len(runs) < 2:
             continue
-        v = p * (1 - p) / max(n, 1)
-        per_seed_rates = seeds[0] if seeds else []
-        if len(per_seed_rates) > 1:
-            v = max(v, float(np.var(per_seed_rates, ddof=1)) / len(per_seed_rates))
-        var += v
-    return 2 * math.sqrt(var)
+        p = np.array([x for x, _ in runs])
+        n = np.array([max(k, 2) for _, k in runs])
+        s2, m = float(p.var(ddof=1)), float(p.mean())
+        num += s2 - float(np.mean(p * (1 - p) / (n - 1)))
+        den += m * (1 - m) + s2 / len(p)
+        used += 1
+    return num, den, used
 
 
-def claim_side(recs, row: str, tasks, **match) -> tuple:
-    """A side of a claim (``noise``): the row's mean success over ``tasks``, the episodes behind
-    it, and its per-seed means over the tasks it ran."""
+def training_spread(records) -> float | None:
+    """c, the seed-to-seed variance of one cell's success beyond its binomial part, in units of
+    p (1 - p): a new seed moves a cell of success p by sd sqrt(c p (1 - p)), as if the trained
+    policy were drawn with 1 / c episodes' worth of binomial noise. Pooled over every cell of
+    ``records`` run on two or more seeds (a cell: row, task, cue lag, r):
+
+        c = sum(s^2 - b) / sum(m (1 - m) + s^2 / S)
+
+    with s^2 the cell's variance over its S seeds, b = mean p_i (1 - p_i) / (n_i - 1) the
+    unbiased binomial part of it, and m (1 - m) + s^2 / S the unbiased p (1 - p) of the cell's
+    mean m. None where no cell has two seeds."""
+    num, den, _ = spread_terms(records)
+    return max(0.0, num / den) if den > 0 else None
+
+
+def training_spreads(records) -> dict:
+    """Each row's seed spread c (``training_spread`` of its own records) where it has at least
+    SPREAD_MIN_CELLS cells on two or more seeds, else the spread pooled over every row (rows
+    differ: measured, from near 0 for the oracle to about 0.12 for the raw-frame rows); the
+    pooled value also under the key None."""
+    pooled = training_spread(records)
+    out = {None: pooled}
+    for row in {r["row"] for r in records}:
+        mine = [r for r in records if r["row"] == row]
+        num, den, cells = spread_terms(mine)
+        out[row] = max(0.0, num / den) if cells >= SPREAD_MIN_CELLS and den > 0 else pooled
+    return out
+
+
+def band_parts(*sides: Side) -> tuple[float, float, float]:
+    """The noise band of a difference of success rates, in its two parts, each as two standard
+    errors: (binomial, seeds, total), total^2 = binomial^2 + seeds^2. For a side of mean success
+    over T cells, S seeds and E episodes per cell and seed, with q = p (1 - p) of each cell,
+
+        binomial variance = sum(q) / (T^2 S E)         (more episodes shrink it)
+        seed variance     = c sum(q) / (T^2 S)         (only more seeds do; c: the side's spread)
+
+    and the sides' variances add (their trainings are separate). A side whose spread is None
+    (one seed everywhere) adds its binomial part only."""
+    binomial = seeds = 0.0
+    for side in sides:
+        q = [p * (1 - p) for p in side.cell_means if math.isfinite(p)]
+        if not q:
+            continue
+        scale = sum(q) / (len(q) ** 2 * max(side.seeds, 1))
+        binomial += scale / max(side.episodes, 1)
+        seeds += (side.spread or 0.0) * scale
+    return 2 * math.sqrt(binomial), 2 * math.sqrt(seeds), 2 * math.sqrt(binomial + seeds)
+
+
+def noise(*sides: Side) -> float:
+    """The 'within noise' band of a difference of success rates (``band_parts``' total)."""
+    return band_parts(*sides)[2]
+
+
+def claim_side(recs, row: str, tasks, spreads: dict | None = None, **match) -> Side:
+    """A side of a claim (``noise``): the row's success on each of ``tasks`` it ran, averaged
+    over its seeds, the number of seeds, the mean episodes per task and seed, and the row's
+    spread from ``spreads`` (``training_spreads``; None: none known)."""
     sel = [r for r in select(recs, row=row, **match) if r["task"] in tasks]
-    present = [t for t in tasks if any(r["task"] == t for r in sel)]
-    return mean_of(sel, row), sum(r["n_episodes"] for r in sel), per_seed(sel, "success_rate", present)
+    return _side(sel, lambda r: r["task"], (spreads or {}).get(row, (spreads or {}).get(None)))
+
+
+def _side(sel, key, spread) -> Side:
+    cells: dict = {}
+    for r in sel:
+        cells.setdefault(key(r), []).append(r["success_rate"])
+    seeds = len({r["seed"] for r in sel})
+    episodes = float(np.mean([r["n_episodes"] for r in sel])) if sel else 0.0
+    return Side(tuple(float(np.mean(v)) for v in cells.values()), seeds, episodes, spread)
+
+
+def band_note(parts: tuple[float, float, float]) -> str:
+    binomial, seeds, total = parts
+    return f"±{total:.2f} (binomial ±{binomial:.2f}, seeds ±{seeds:.2f})" if seeds else f"±{total:.2f} (binomial)"
 
 
 def check_relations(relations) -> tuple:
-    """The verdict of a claim made of relations (a, op, b), each side a ``noise`` side (success
-    rate, episodes[, per-seed rates]): '>' holds when a exceeds b by more than the noise band,
-    fails when b exceeds a by more, and is within noise otherwise; '>=' fails only when b
-    exceeds a by more than the band; '~' fails when the gap is outside the band and holds
-    inside it only if the band is narrow (at most TIE_BAND: a wide band would let any two
-    rows "tie"), else is within noise. Returns (verdict, a note of each relation's band)."""
-    states, bands = [], []
+    """The verdict of a claim made of relations (a, op, b), each side a ``Side``: '>' holds
+    when a exceeds b by more than the noise band (``band_parts``), fails when b exceeds a by more, and is within noise otherwise; '>=' fails
+    only when b exceeds a by more than the band; '~' fails when the gap is outside the band
+    and holds inside it only if the band is narrow (at most TIE_BAND: a wide band would let any
+    two rows "tie"), else is within noise. Returns (verdict, a note of each relation's band
+    and its parts)."""
+    states, notes = [], []
     for side_a, op, side_b in relations:
-        a, b = side_a[0], side_b[0]
+        a, b = side_a.mean, side_b.mean
         if not (math.isfinite(a) and math.isfinite(b)):
             return None, ""
-        band = noise(side_a, side_b)
-        bands.append(band)
+        parts = band_parts(side_a, side_b)
+        band = parts[2]
+        notes.append(band_note(parts))
         gap = a - b
         if op == "~":
             states.append(False if abs(gap) > band else (True if band <= TIE_BAND else NOISE))
@@ -146,51 +236,70 @@ def check_relations(relations) -> tuple:
             states.append(False if gap < -band else True)
         else:
             states.append(True if gap > band else (False if gap < -band else NOISE))
-    note = "noise band" + ("s" if len(bands) > 1 else "") + " " + ", ".join(f"±{b:.2f}" for b in bands)
+    note = "noise band" + ("s" if len(notes) > 1 else "") + " " + ", ".join(notes)
     if False in states:
         return False, note
     return (NOISE if NOISE in states else True), note
 
 
-def main_claims(records, table: Table) -> list[str]:
-    """The paper's claims on the main table, each checked on the records there are, against
-    the noise behind each mean (``check_relations``)."""
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """A claim of the paper on a table: its words, its relations (a, op, b) between ``Side`` s
+    (``check_relations``), and the numbers its line shows."""
+
+    words: str
+    relations: tuple
+    numbers: str
+    sep: str = ", "  # between the numbers and the bands in the line
+
+    def line(self) -> str:
+        ok, bands = check_relations(self.relations)
+        return verdict(ok, self.words, self.numbers + (f"{self.sep}{bands}" if ok is not None else ""))
+
+
+def main_claim_list(records, table: Table, spreads: dict | None = None) -> list[Claim]:
+    """The paper's claims on the main table (``main_claims``)."""
+    spreads = training_spreads(records) if spreads is None else spreads
     recs = [r for r in select(records, cue_lag=table.cue_lags[0], replan=table.replans[0]) if r["group"] in table.groups]
     lagged = [t for t, s in toy_env.TASKS.items() if s.benchmark_cue_lag > 4]
     transient = [t for t, s in toy_env.TASKS.items() if s.family == "multi_goal"]
 
     def m(row, tasks=None):
-        return claim_side(recs, row, list(toy_env.TASKS) if tasks is None else tasks)
-
-    def line(claim, relations, numbers):
-        ok, bands = check_relations(relations)
-        return verdict(ok, claim, numbers + (f", {bands}" if ok is not None else ""))
+        return claim_side(recs, row, list(toy_env.TASKS) if tasks is None else tasks, spreads)
 
     f, l4, u = m("frame", lagged), m("raw_last4", lagged), m("raw_uniform", lagged)
     i, ut = m("intent", transient), m("raw_uniform", transient)
     means = {row: m(row) for row in table.rows}
     o = means.pop("oracle")
-    best = max(means, key=lambda k: means[k][0] if math.isfinite(means[k][0]) else -1)
-    nan = (float("nan"), 0, [])
+    best = max(means, key=lambda k: means[k].mean if math.isfinite(means[k].mean) else -1)
+    nan = Side((), 0, 0)
     mem, i_all, fr = means.get("memory", nan), means.get("intent", nan), means.get("frame", nan)
     return [
-        line("frame-only and last-4 within noise where the cue lag exceeds 4", [(f, "~", l4)],
-             f"{f[0]:.2f} vs {l4[0]:.2f}"),
-        line("4-of-16 above last-4 on the lagged tasks", [(u, ">", l4)], f"{u[0]:.2f} vs {l4[0]:.2f}"),
-        line("IntentVLA-mini above 4-of-16 on the transient-cue tasks", [(i, ">", ut)], f"{i[0]:.2f} vs {ut[0]:.2f}"),
-        line("oracle at or above every other row", [(o, ">=", means[best])],
-             f"oracle {o[0]:.2f}, best other {ROWS[best].label} {means[best][0]:.2f}"),
-        line("frame-only < MemoryVLA-style bank < IntentVLA-mini", [(mem, ">", fr), (i_all, ">", mem)],
-             f"{fr[0]:.2f} < {mem[0]:.2f} < {i_all[0]:.2f}"),
+        Claim("frame-only and last-4 within noise where the cue lag exceeds 4", ((f, "~", l4),),
+              f"{f.mean:.2f} vs {l4.mean:.2f}"),
+        Claim("4-of-16 above last-4 on the lagged tasks", ((u, ">", l4),), f"{u.mean:.2f} vs {l4.mean:.2f}"),
+        Claim("IntentVLA-mini above 4-of-16 on the transient-cue tasks", ((i, ">", ut),), f"{i.mean:.2f} vs {ut.mean:.2f}"),
+        Claim("oracle at or above every other row", ((o, ">=", means[best]),),
+              f"oracle {o.mean:.2f}, best other {ROWS[best].label} {means[best].mean:.2f}"),
+        Claim("frame-only < MemoryVLA-style bank < IntentVLA-mini", ((mem, ">", fr), (i_all, ">", mem)),
+              f"{fr.mean:.2f} < {mem.mean:.2f} < {i_all.mean:.2f}"),
     ]
 
 
-def family_claim(recs, table: Table, name: str) -> str:
-    """The paper's claim on an ablation table, against the binomial noise (``check_relations``)."""
+def main_claims(records, table: Table, spreads: dict | None = None) -> list[str]:
+    """The paper's claims on the main table, each checked on the records there are, against
+    the noise behind each mean (``check_relations``; ``spreads``: each row's seed spread, by
+    default ``training_spreads`` of these records)."""
+    return [c.line() for c in main_claim_list(records, table, spreads)]
+
+
+def family_claim_of(recs, table: Table, name: str, spreads: dict | None = None) -> Claim:
+    """The paper's claim on an ablation table (``family_claim``)."""
+    spreads = training_spreads(recs) if spreads is None else spreads
     rows, lag = list(table.rows), table.cue_lags[0]
     # compared on the tasks every row has run, so that a partly run row is not set against another mean
     common = set.intersection(*[{r["task"] for r in select(recs, row=row, cue_lag=lag)} for row in rows])
-    m = {row: claim_side(recs, row, sorted(common), cue_lag=lag) for row in rows}
+    m = {row: claim_side(recs, row, sorted(common), spreads, cue_lag=lag) for row in rows}
     claims = {"window": ("K = 16 best on average", lambda: [(m["intent"], ">", m["intent_k8"]),
                                                             (m["intent"], ">", m["intent_k24"])]),
               "encoder": ("vggt_mini above the cnn encoder", lambda: [(m["intent"], ">", m["intent_cnn"])]),
@@ -199,26 +308,50 @@ def family_claim(recs, table: Table, name: str) -> str:
                                       (m["intent"], ">", m["intent_no_token"])]),
               "lag1": ("every history row and the oracle above frame-only (one past frame suffices)",
                        lambda: [(m[r], ">", m["frame"]) for r in rows if r != "frame"])}
-    claim, relations = claims[name]
-    ok, bands = check_relations(relations())
-    text = ", ".join(f"{ROWS[r].label} {m[r][0]:.2f}" for r in rows) + f"; mean over the {len(common)} tasks all rows ran"
-    return verdict(ok, claim, text + (f"; {bands}" if ok is not None else ""))
+    words, relations = claims[name]
+    text = ", ".join(f"{ROWS[r].label} {m[r].mean:.2f}" for r in rows) + f"; mean over the {len(common)} tasks all rows ran"
+    return Claim(words, tuple(relations()), text, sep="; ")
 
 
-def pooled_side(recs, row: str, lags) -> tuple:
-    """A ``noise`` side of a row over several cue lags: its mean success over them, the
-    episodes behind it, and its per-seed means over them."""
-    sel = [r for r in recs if r["row"] == row and r["cue_lag"] in lags]
-    by_seed: dict[int, list[float]] = {}
-    for r in sel:
-        by_seed.setdefault(r["seed"], []).append(r["success_rate"])
-    return mean_of(sel, row), sum(r["n_episodes"] for r in sel), [float(np.mean(v)) for v in by_seed.values()]
+def family_claim(recs, table: Table, name: str, spreads: dict | None = None) -> str:
+    """The paper's claim on an ablation table, against the noise (``check_relations``;
+    ``spreads`` as in ``main_claims``)."""
+    return family_claim_of(recs, table, name, spreads).line()
 
 
-def lag_sweep_claims(recs, table: Table) -> list[str]:
+def resized(claim: Claim, seeds: int, episodes: float) -> Claim:
+    """``claim`` with every side's band as at ``seeds`` seeds and ``episodes`` episodes per
+    cell and seed, the means unchanged: what the same gaps would be weighed against at those
+    sizes (a projection; a re-run also moves the means)."""
+    def side(x: Side) -> Side:
+        return dataclasses.replace(x, seeds=seeds, episodes=episodes)
+    return dataclasses.replace(claim, relations=tuple((side(a), op, side(b)) for a, op, b in claim.relations))
+
+
+def seeds_for_band(claim: Claim, episodes: float, band: float) -> int | None:
+    """The fewest seeds at which every relation of ``claim`` has a noise band of at most
+    ``band`` with ``episodes`` episodes per cell and seed (a band shrinks as 1 / sqrt(seeds));
+    None where a side has no cells."""
+    need = 1
+    for a, _, b in resized(claim, 1, episodes).relations:
+        if not (a.cell_means and b.cell_means):
+            return None
+        need = max(need, math.ceil((noise(a, b) / band) ** 2))
+    return need
+
+
+def pooled_side(recs, row: str, lags, spreads: dict | None = None) -> Side:
+    """A ``noise`` side of a row over several cue lags: one cell per (task, lag)."""
+    return _side([r for r in recs if r["row"] == row and r["cue_lag"] in lags], lambda r: (r["task"], r["cue_lag"]),
+                 (spreads or {}).get(row, (spreads or {}).get(None)))
+
+
+def lag_sweep_claims(recs, table: Table, spreads: dict | None = None) -> list[str]:
     """The window-coverage law on the lag sweep, a line per history row and one over them all:
     the row is above frame-only at the lags its window covers (L <= reach) and level with it
-    at the lags past its reach, each side pooled over those lags (``check_relations``)."""
+    at the lags past its reach, each side pooled over those lags (``check_relations``;
+    ``spreads`` as in ``main_claims``)."""
+    spreads = training_spreads(recs) if spreads is None else spreads
     lags = list(table.cue_lags)
     lines, every, verdicts = [], [], {}
     for row in table.rows:
@@ -229,9 +362,9 @@ def lag_sweep_claims(recs, table: Table) -> list[str]:
         relations, numbers = [], []
         for part, op, words in ((covered, ">", "L <= "), (past, "~", "L > ")):
             if part:
-                a, b = pooled_side(recs, row, part), pooled_side(recs, "frame", part)
+                a, b = pooled_side(recs, row, part, spreads), pooled_side(recs, "frame", part, spreads)
                 relations.append((a, op, b))
-                numbers.append(f"{a[0]:.2f} vs {b[0]:.2f} at {words}{frames_back}")
+                numbers.append(f"{a.mean:.2f} vs {b.mean:.2f} at {words}{frames_back}")
         every += relations
         ok, bands = check_relations(relations)
         verdicts[row] = ok

@@ -1,0 +1,51 @@
+"""The noise benchmark: its arithmetic on fixed measurements, and docs/noise.md is what it renders
+from the committed measurements and records (no number in it is typed by hand)."""
+import math
+import os
+
+import pytest
+
+from benchmarks import noise
+from benchmarks.paper_tables import spec
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+JOB = noise.CELLS[0]
+TASK = spec.group_tasks(JOB.group)[0]
+
+
+def measurement(threads, k, successes, episodes=50):
+    return {"key": f"{threads}-{k}", "cell": JOB.name(), "row": JOB.row, "group": JOB.group, "seed": JOB.seed,
+            "threads": threads, "task": TASK, "set": k, "episodes": episodes, "successes": successes}
+
+
+def suite_record(seed, success):
+    return {"row": JOB.row, "task": TASK, "seed": seed, "success_rate": success, "group": JOB.group,
+            "cue_lag": JOB.cue_lag, "replan": JOB.replan, "n_episodes": 50}
+
+
+def test_cell_rows_put_the_three_parts_side_by_side():
+    ms = [measurement(1, k, s) for k, s in enumerate((20, 30, 25, 25))] + [measurement(2, k, 40) for k in range(4)]
+    recs = [suite_record(10, 0.4), suite_record(11, 0.6), suite_record(12, 0.5)]
+    (row,) = noise.cell_rows(ms, recs, {JOB.row: 0.06, None: 0.05})
+    assert row["p"] == pytest.approx(0.5) and row["p_two_threads"] == pytest.approx(0.8)
+    assert row["set_sd"] == pytest.approx(math.sqrt(2 * 0.1 ** 2 / 3))  # rates 0.4 0.6 0.5 0.5
+    assert row["binomial_sd"] == pytest.approx(math.sqrt(0.25 / 50))
+    assert row["seed_sd"] == pytest.approx(0.1) and row["seeds"] == [10, 11, 12]
+    assert row["seed_part_sd"] == pytest.approx(math.sqrt(0.06 * 0.25))
+    assert row["record"] == 0.4 and row["set0"] == pytest.approx(0.4)  # set 0 is the suite's own evaluation
+
+
+def test_numerics_spread_is_what_a_thread_change_adds_beyond_the_binomial():
+    # p = 0.5 at both thread counts: d = 0, the spread is minus the binomial part (nothing beyond it)
+    same = [{"p": 0.5, "p_two_threads": 0.5, "episodes_each": 200}]
+    assert noise.numerics_spread(same) == pytest.approx(-1 / 200)
+    apart = [{"p": 0.3, "p_two_threads": 0.7, "episodes_each": 200}]  # d = 0.4, q = 0.25
+    assert noise.numerics_spread(apart) == pytest.approx((0.16 / 2 - 0.25 / 200) / 0.25)
+    assert noise.numerics_spread([{"p": 0.3, "p_two_threads": float("nan"), "episodes_each": 200}]) is None
+
+
+def test_docs_noise_is_rendered_from_the_committed_measurements_and_records():
+    with open(os.path.join(ROOT, "docs", "noise.md")) as f:
+        committed = f.read()
+    assert committed == noise.render_doc(noise.read_measurements(), noise.suite_records()), \
+        "docs/noise.md is stale: python -m benchmarks.noise --render"
