@@ -24,8 +24,23 @@ What lives here
       L intent-free frames between the last frame that reveals the intent and the decision
       that needs it; L = 1 (the default) is the original tasks, bit for bit. On the bimanual
       tasks the stretch is the handoff wait.
-    * Scripted experts (``expert_action``), the demo collector (``collect_demos``, ``Demos``),
+    * Scripted experts (``expert_action``: each task's own ``expert_action`` method), the one
+      expert-episode loop (``expert_steps``), the demo collector (``collect_demos``, ``Demos``),
       and a command line that draws a filmstrip of one expert episode.
+
+Adding a task
+    Write one subclass of ``AliasedTableEnv`` (or of a family's base: ``_BackAndForthEnv``,
+    ``MoveBlockToOtherGridEnv``, ``_TransientCueEnv``, ``_HandoffEnv``) that declares
+    ``task = TaskSpec(name, family, instruction, num_intents, phases, max_episode_steps,
+    benchmark_cue_lag=..., holds=...)`` and implements the required hooks: ``_sample_layout``
+    (places and start place), ``_is_success``, ``current_intent``, ``intent_destinations`` and
+    ``_phase``. Defining the class registers it (``register_task``): its spec in ``TASKS``, the
+    class in ``ENV_CLASSES``, its family in ``FAMILIES`` and the gymnasium id
+    ``IntentVLAMini/<name>-v0``. The scripted expert is the class's ``expert_action``; the
+    default one (reach, grasp, carry to ``next_destination``, release) fits a one-gripper
+    pick-and-place, steered by ``expert_hold`` and ``expert_pauses``. ``AliasedTableEnv``'s
+    docstring lists every hook with its default (the cue-lag hold, the aliasing count, drawing,
+    the geometry, the chunk classifier).
 
 What does not live here: models (intentvla_mini.py), training (train_toy.py), evaluation
 (evaluation.py), the notebooks' helpers (notebooks/lesson_helpers.py).
@@ -58,12 +73,13 @@ Coordinates and actions
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
 import warnings
 import zipfile
 import zlib
-from typing import Any
+from typing import Any, Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -134,10 +150,10 @@ CUE_RGB = np.array([250, 200, 20], np.float32)  # the transient cue (flash marke
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
-    """Static description of one task."""
+    """Static description of one task, declared on its env class (``task = TaskSpec(...)``)."""
 
     name: str
-    family: str  # "back_and_forth" or "crossing_path"
+    family: str  # "back_and_forth", "crossing_path", "multi_goal" or "bimanual" (FAMILIES)
     instruction: str  # the same for every intent of the task
     num_intents: int  # M: the most continuations one frame can alias
     phases: tuple[str, ...]  # names of info["phase"] values
@@ -164,7 +180,9 @@ class TaskSpec:
         return self.max_episode_steps + math.ceil(1.5 * self.holds * (check_cue_lag(cue_lag) - 1))
 
 
-TASKS: dict[str, TaskSpec] = {}
+TASKS: dict[str, TaskSpec] = {}  # env id -> spec, in the order the task classes are defined
+ENV_CLASSES: dict[str, type] = {}  # bare task name -> its env class
+FAMILIES: tuple[str, ...] = ()  # the families of the tasks in TASKS, sorted
 STEP_LIMIT_NOTE = """The paper sets each step limit to twice the training horizon. Here an
 uncommitted policy (one that, while carrying, re-draws its destination uniformly among the
 plausible ones every 4 steps and otherwise acts like the expert) then still finished by
@@ -197,48 +215,6 @@ def check_cue_lag(cue_lag) -> int:
     return int(cue_lag)
 
 
-def _register_spec(spec: TaskSpec) -> None:
-    TASKS[f"{NAMESPACE}/{spec.name}-v0"] = spec
-
-
-_register_spec(TaskSpec(
-    "MoveBlockOutAndBack", "back_and_forth",
-    "move the block to the other pad and then bring it back", 2,
-    ("reach", "carry_out", "at_far_pad", "carry_back"), 102, benchmark_cue_lag=8, holds=2))
-_register_spec(TaskSpec(
-    "CookAndReturn", "back_and_forth",
-    "cook the item on the other pad and then bring it back", 2,
-    ("reach", "carry_to_skillet", "on_skillet", "carry_to_plate"), 110, benchmark_cue_lag=8,
-    holds=2))
-_register_spec(TaskSpec(
-    "MoveBlockToOtherGrid", "crossing_path",
-    "move the block to the other grid", 2, ("reach", "carry"), 70, benchmark_cue_lag=8, holds=1))
-_register_spec(TaskSpec(
-    "MoveBlockToOppositeGrid", "crossing_path",
-    "move the block to the opposite grid", 4, ("reach", "carry"), 75, benchmark_cue_lag=20,
-    holds=1))
-
-_register_spec(TaskSpec(
-    "PickFlashedBlock", "multi_goal",
-    "put the flashed block on the empty pad", 3, ("before_cue", "cue", "wait", "act"), 47,
-    benchmark_cue_lag=12, holds=1))
-_register_spec(TaskSpec(
-    "InspectLabelAndPlace", "multi_goal",
-    "read the label and put the block on the matching pad", 2,
-    ("before_cue", "cue", "wait", "act"), 23, benchmark_cue_lag=6, holds=1))
-
-_register_spec(TaskSpec(
-    "HandOverPillBottle", "bimanual", "hand the bottle over to the other side", 2,
-    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 90, benchmark_cue_lag=8,
-    holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM))
-_register_spec(TaskSpec(
-    "HandOverRoller", "bimanual", "hand the roller over to the other side", 2,
-    ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 56, benchmark_cue_lag=8,
-    holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM))
-
-FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
-
-
 def resolve_task(task: str) -> str:
     """Return the full env id for ``task`` (a full id or a bare name such as ``CookAndReturn``)."""
     if task in TASKS:
@@ -247,6 +223,40 @@ def resolve_task(task: str) -> str:
         if spec.name == task:
             return env_id
     raise ValueError(f"unknown task {task!r}; accepted: {sorted(TASKS)} (or their bare names)")
+
+
+def register_task(cls) -> None:
+    """Make the task class ``cls`` known: its spec (``cls.task``) in TASKS, the class in
+    ENV_CLASSES, its family in FAMILIES and its env id in gymnasium's registry. Defining a
+    subclass of AliasedTableEnv that declares its own ``task`` calls it: a task is added in
+    one place, its class."""
+    global FAMILIES
+    spec = cls.__dict__.get("task")
+    if not isinstance(spec, TaskSpec):
+        raise TypeError(f"{cls.__name__}.task = {spec!r}; accepted: a TaskSpec declared on the class")
+    env_id = f"{NAMESPACE}/{spec.name}-v0"
+    if env_id in TASKS:
+        raise ValueError(f"{cls.__name__} declares task {spec.name!r}, which "
+                         f"{ENV_CLASSES[spec.name].__name__} already declares; accepted: a name not in "
+                         f"{[s.name for s in TASKS.values()]}")
+    TASKS[env_id] = spec
+    ENV_CLASSES[spec.name] = cls
+    FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
+    if env_id not in gym.registry:  # the module run as a script registers its classes first
+        # No TimeLimit wrapper: the env truncates at TaskSpec.step_limit(cue_lag) itself.
+        gym.register(id=env_id, entry_point=cls)
+
+
+def unregister_task(task: str) -> None:
+    """Undo ``register_task`` for ``task`` (a full id or bare name), so that a task class that
+    lives for a while only (one a test defines) leaves TASKS, ENV_CLASSES, FAMILIES and
+    gymnasium's registry as they were."""
+    global FAMILIES
+    env_id = resolve_task(task)
+    cls = ENV_CLASSES.pop(TASKS.pop(env_id).name)
+    FAMILIES = tuple(sorted({s.family for s in TASKS.values()}))
+    if env_id in gym.registry and gym.registry[env_id].entry_point is cls:
+        del gym.registry[env_id]
 
 
 # ----------------------------------------------------------------------------- rasteriser
@@ -344,22 +354,76 @@ def move_toward(pos: np.ndarray, target) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- environment
 class AliasedTableEnv(gym.Env):
-    """Base class of the toy tasks: physics, rendering, grasping and the info dict.
+    """Base class of the toy tasks: physics, rendering, grasping, the cue-lag hold, the info
+    dict and the one-gripper expert.
 
-    A subclass sets ``spec_name`` and implements ``_sample_layout`` (places, start place),
-    ``_update_progress`` (task flags after each step), ``_destination`` (where the object must
-    go next, given the episode's latent state), ``intent_destinations`` (the place each intent
-    id heads for) and ``_alias_count``.
+    A task is one subclass that declares ``task = TaskSpec(...)``; defining it registers the
+    task (``register_task``). A subclass without a ``task`` of its own (the base of a family)
+    is not registered and cannot be made. The base calls the hooks below; the required ones
+    raise ``NotImplementedError``, the others have the default given in brackets.
+
+    Class attributes
+        task                 the TaskSpec (required on a task class)
+        place_style          how the places are drawn: "pad" or "grid" ["pad"]
+        intent_option        the reset option that fixes the intent in a layout, for
+                             ``intent_options`` [None]. The base reset takes "start_place"
+                             (a task whose intent is its start place); a task that names
+                             another option takes it out of ``options`` in its own ``reset``
+        grasp_while_holding  the expert closes the gripper during its cue-lag hold [False]
+        object_half          half sizes (x, y) of the object's box [the block's]
+        grasp_offsets        points on the object (its frame) a gripper can hold [its centre]
+        _hold_resets_on_release  a release starts the cue-lag hold afresh [True]
+
+    Required hooks
+        _sample_layout(rng)    (places (P, 2), start place index); may set layout attributes
+        _is_success()          whether the task is done
+        current_intent()       the episode's latent intent id now
+        intent_destinations()  (M, 2): the place each intent id carries the object to
+        _phase()               an index into ``task.phases``
+
+    Hooks with a default
+        _agent_start(rng)      where the grippers start [anywhere on the table]
+        _init_progress()       set the task's flags at reset [nothing]
+        _update_progress()     update them after each step [nothing]
+        next_destination()     the place the object must go next [the current intent's]
+        _alias_count()         continuations the frame alone leaves plausible [M while the
+                               object is held, else 1]
+        staging_point()        where a carry's cue-lag hold takes place [None: no hold]
+        _in_hold()             whether this frame belongs to the hold [the object held at the
+                               staging point]
+        cue_visible()          whether a transient cue shows [False]
+        expert_hold()          where the expert stays for the cue lag [the staging point while
+                               it holds the object and the hold is not done]
+        expert_pauses()        whether the expert leaves the released object where it is this
+                               step [False]
+        expert_action()        the scripted expert [reach, grasp, carry to next_destination(),
+                               release; see the method]
+        _confine(k, target)    the target gripper k may head for [the target]
+        _arrival(k, pos, delta, target)  where gripper k ends a step [pos + delta]
+        _draw_fixtures(img), _draw_cue(img)  static extras, the cue [nothing]
+        _draw_object(img)      [a red square of the block's size]
+        geometry()             the geometry pretraining's target [GEOMETRY_DIM values]
+        chunk_intent(actions)  the intent a proposed chunk heads for [carry and release rules]
+        _idle_intent()         that of a chunk that leaves the object where it is [-1]
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_DT))}
-    spec_name: str = ""
+    task: TaskSpec | None = None
     place_style = "pad"
-    intent_option: str | None = None  # the reset option that fixes the intent in a layout
-    grasp_while_holding = False  # the expert closes the gripper during its cue-lag hold
-    n_grippers = 1  # each gripper takes 3 action values and shows 3 proprio values
-    object_half = (BLOCK_HALF, BLOCK_HALF)  # half sizes (x, y) of the object's box
-    grasp_offsets = ((0.0, 0.0),)  # points on the object (its frame) a gripper can hold
+    intent_option: str | None = None
+    grasp_while_holding = False
+    object_half = (BLOCK_HALF, BLOCK_HALF)
+    grasp_offsets = ((0.0, 0.0),)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "task" in cls.__dict__:
+            register_task(cls)
+
+    @property
+    def n_grippers(self) -> int:
+        """Grippers of the task: each takes 3 action values and shows 3 proprio values."""
+        return self.task.n_grippers
 
     def __init__(self, render_mode: str | None = None, image_size: int = DEFAULT_IMAGE_SIZE,
                  render_size: int = 256, cue_lag: int | None = None, closed_loop_windows: bool = False):
@@ -378,7 +442,9 @@ class AliasedTableEnv(gym.Env):
         for name, value in (("image_size", image_size), ("render_size", render_size)):
             if not isinstance(value, (int, np.integer)) or not 16 <= value <= 1024:
                 raise ValueError(f"{name}={value!r}; accepted: an int in [16, 1024]")
-        self.task = TASKS[f"{NAMESPACE}/{self.spec_name}-v0"]
+        if self.task is None:
+            raise TypeError(f"{type(self).__name__} declares no task; accepted: a task class (one of "
+                            f"{sorted(ENV_CLASSES)})")
         self.cue_lag = check_cue_lag(cue_lag)  # see CUE_LAG_NOTE
         # The env truncates by itself (it is registered without a TimeLimit), so that
         # gymnasium.make(id, cue_lag=L) gets the step limit of that lag.
@@ -398,25 +464,23 @@ class AliasedTableEnv(gym.Env):
 
     # --- episode set-up -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Start an episode. For crossing-path tasks ``options={"start_place": k}`` fixes
-        where the object starts (the layout still comes from ``seed``), which puts two intents
-        into one layout. Any other option key is refused (the cue lag, for one, is set when the
-        env is made: ``make_env(task, cue_lag=L)``)."""
-        unknown = sorted(set(options or {}) - {"start_place"}, key=str)
+        """Start an episode. On a task whose intent is its start place (``intent_option`` is
+        "start_place") ``options={"start_place": k}`` fixes where the object starts (the layout
+        still comes from ``seed``), which puts two intents into one layout. Any other option
+        key is refused (the cue lag, for one, is set when the env is made: ``make_env(task,
+        cue_lag=L)``)."""
+        taken = {"start_place"} if self.intent_option == "start_place" else set()
+        unknown = sorted(set(options or {}) - taken, key=str)
         if unknown:
             keys = ", ".join(map(repr, unknown))
             accepted = f"{{{self.intent_option!r}: ...}}" if self.intent_option else "None (this task takes no option)"
-            raise ValueError(f"reset options {keys} on {self.spec_name}; accepted: {accepted}"
+            raise ValueError(f"reset options {keys} on {self.task.name}; accepted: {accepted}"
                              + ("; the cue lag is set when the env is made: make_env(task, cue_lag=L)"
                                 if "cue_lag" in unknown else ""))
         super().reset(seed=seed)
         rng = self.np_random
         self.places, start = self._sample_layout(rng)
         if options and "start_place" in options:
-            if self.intent_option != "start_place":
-                takers = [n for n, c in ENV_CLASSES.items() if c.intent_option == "start_place"]
-                raise ValueError(f"options['start_place'] on {self.spec_name}; accepted only by "
-                                 f"the tasks whose intent is their start place: {takers}")
             k = options["start_place"]
             if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(self.places):
                 raise ValueError(f"start_place={k!r}; accepted: an integer 0..{len(self.places) - 1}")
@@ -469,7 +533,7 @@ class AliasedTableEnv(gym.Env):
         if self._space is None:
             raise RuntimeError("call reset() before step()")
         if self.ended:
-            raise RuntimeError(f"{self.spec_name}: the episode has ended ({self.ended}); accepted: reset() "
+            raise RuntimeError(f"{self.task.name}: the episode has ended ({self.ended}); accepted: reset() "
                                "before the next step()")
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         dim = self.action_space.shape[0]
@@ -545,6 +609,12 @@ class AliasedTableEnv(gym.Env):
         return any(j is not None for j in self.joints)
 
     @property
+    def is_success(self) -> bool:
+        """Whether the task is done now (``info["is_success"]``; at the end of an episode: how
+        it ended)."""
+        return bool(self._is_success())
+
+    @property
     def gripper_closed(self) -> bool:
         """Whether the (first) gripper is closed."""
         return self.grippers_closed[0]
@@ -593,8 +663,35 @@ class AliasedTableEnv(gym.Env):
             return self.staging_point()
         return None
 
+    def expert_pauses(self) -> bool:
+        """Whether the expert leaves the released object where it is this step, its gripper
+        open over it (a task that makes the expert wait on a place says when)."""
+        return False
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's action for the true state now (memoryless), one gripper.
+
+        It stays where ``expert_hold`` says while a cue-lag hold is due, reaches the object,
+        closes over it, carries it straight to ``next_destination``, opens there, and waits
+        while ``expert_pauses``; then it goes on to the next destination the same way. A task
+        with other moves (two grippers) overrides it."""
+        hold = self.expert_hold()
+        if hold is not None:  # the stretch that makes the cue lag: stay (or go) there
+            grip = 1.0 if self.holding or self.grasp_while_holding else -1.0
+            return np.array([hold[0], hold[1], grip], np.float32)
+        agent = np.array(self.agent.position)
+        obj = np.array(self.obj.position)
+        if self.holding:
+            dest = self.next_destination()
+            if np.hypot(*(agent - dest)) < AT_TOL:
+                return np.array([dest[0], dest[1], -1.0], np.float32)  # arrived: release
+            return np.array([dest[0], dest[1], 1.0], np.float32)
+        if self.expert_pauses() or np.hypot(*(agent - obj)) >= AT_TOL:
+            return np.array([obj[0], obj[1], -1.0], np.float32)  # reach (or pause)
+        return np.array([obj[0], obj[1], 1.0], np.float32)  # over the object: grasp
+
     def cue_visible(self) -> bool:
-        """Whether a transient cue shows in the current frame (multi-goal tasks only)."""
+        """Whether a transient cue shows in the current frame."""
         return False
 
     def next_destination(self) -> np.ndarray:
@@ -796,6 +893,10 @@ class _BackAndForthEnv(AliasedTableEnv):
         if self.rested_on[1] >= self.dwell:
             self.done_far = True
 
+    def expert_pauses(self):
+        # After a release on B the expert waits EXPERT_PAUSE_STEPS (or while the item cooks).
+        return 0 < self.rested_on[1] < max(self.dwell, EXPERT_PAUSE_STEPS)
+
     def current_intent(self):
         return int(self.done_far)
 
@@ -812,7 +913,10 @@ class _BackAndForthEnv(AliasedTableEnv):
 
 
 class MoveBlockOutAndBackEnv(_BackAndForthEnv):
-    spec_name = "MoveBlockOutAndBack"
+    task = TaskSpec(
+        "MoveBlockOutAndBack", "back_and_forth",
+        "move the block to the other pad and then bring it back", 2,
+        ("reach", "carry_out", "at_far_pad", "carry_back"), 102, benchmark_cue_lag=8, holds=2)
 
 
 class CookAndReturnEnv(_BackAndForthEnv):
@@ -821,7 +925,11 @@ class CookAndReturnEnv(_BackAndForthEnv):
     The dwell adds identical static frames: how long the item has cooked is visible only to a
     history window that reaches back to its release."""
 
-    spec_name = "CookAndReturn"
+    task = TaskSpec(
+        "CookAndReturn", "back_and_forth",
+        "cook the item on the other pad and then bring it back", 2,
+        ("reach", "carry_to_skillet", "on_skillet", "carry_to_plate"), 110, benchmark_cue_lag=8,
+        holds=2)
     dwell = DWELL_STEPS
 
     def _on_skillet(self) -> bool:
@@ -841,7 +949,9 @@ class MoveBlockToOtherGridEnv(AliasedTableEnv):
 
     intent = index of the destination grid (0 = the left one)."""
 
-    spec_name = "MoveBlockToOtherGrid"
+    task = TaskSpec(
+        "MoveBlockToOtherGrid", "crossing_path",
+        "move the block to the other grid", 2, ("reach", "carry"), 70, benchmark_cue_lag=8, holds=1)
     place_style = "grid"
     intent_option = "start_place"
 
@@ -875,7 +985,10 @@ class MoveBlockToOppositeGridEnv(MoveBlockToOtherGridEnv):
 
     Places are indexed 2 * row + column, so the opposite of k is 3 - k."""
 
-    spec_name = "MoveBlockToOppositeGrid"
+    task = TaskSpec(
+        "MoveBlockToOppositeGrid", "crossing_path",
+        "move the block to the opposite grid", 4, ("reach", "carry"), 75, benchmark_cue_lag=20,
+        holds=1)
 
     def _sample_layout(self, rng):
         centre = rng.uniform(-0.1, 0.1, size=2)
@@ -952,7 +1065,10 @@ class PickFlashedBlockEnv(_TransientCueEnv):
     Departure (toy): only the flashed block is a pymunk body; the other two are drawn into the
     static scene, so closing over one of them holds nothing (the paper's blocks are all real)."""
 
-    spec_name = "PickFlashedBlock"
+    task = TaskSpec(
+        "PickFlashedBlock", "multi_goal",
+        "put the flashed block on the empty pad", 3, ("before_cue", "cue", "wait", "act"), 47,
+        benchmark_cue_lag=12, holds=1)
     cue_steps = FLASH_STEPS
 
     def _sample_layout(self, rng):
@@ -1025,7 +1141,10 @@ class InspectLabelAndPlaceEnv(_TransientCueEnv):
     The gripper starts over the block, grasps it and holds it on the scanner through the
     label and the cue lag; then the carry left or right starts. intent 0 = the left pad."""
 
-    spec_name = "InspectLabelAndPlace"
+    task = TaskSpec(
+        "InspectLabelAndPlace", "multi_goal",
+        "read the label and put the block on the matching pad", 2,
+        ("before_cue", "cue", "wait", "act"), 23, benchmark_cue_lag=6, holds=1)
     cue_steps = LABEL_STEPS
     intent_option = "label"
     grasp_while_holding = True
@@ -1095,7 +1214,6 @@ class _HandoffEnv(AliasedTableEnv):
     directions apart: in the first leg the idle gripper is at rest, in the second at home.
     ``options={"direction": d}`` fixes the direction (the layout still comes from the seed)."""
 
-    n_grippers = 2
     intent_option = "direction"
     _hold_resets_on_release = False  # one handoff per episode, so one wait
 
@@ -1171,8 +1289,8 @@ class _HandoffEnv(AliasedTableEnv):
     def _at(self, k: int, point, tol: float = AT_TOL) -> bool:
         return bool(np.hypot(*(np.array(self.agents[k].position) - point)) < tol)
 
-    def scripted_action(self) -> np.ndarray:
-        """The expert's action (``expert_action`` calls it)."""
+    def expert_action(self) -> np.ndarray:
+        """The expert's action for both grippers: each bimanual task scripts its own."""
         raise NotImplementedError
 
     def geometry(self) -> np.ndarray:
@@ -1245,7 +1363,10 @@ class HandOverPillBottleEnv(_HandoffEnv):
     only once the joint has pulled the bottle under its ring to 1e-12 (SEATED_TOL), so that
     where it rests on the centre pad does not remember from which side it came."""
 
-    spec_name = "HandOverPillBottle"
+    task = TaskSpec(
+        "HandOverPillBottle", "bimanual", "hand the bottle over to the other side", 2,
+        ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 90, benchmark_cue_lag=8,
+        holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM)
 
     def _update_progress(self):
         if not self.holding and self.rested_on[1] > 0:
@@ -1255,7 +1376,7 @@ class HandOverPillBottleEnv(_HandoffEnv):
         return (not self.holding and self.rested_on[1] > 0 and not any(self.grippers_closed)
                 and self._at(0, self.homes[0], tol) and self._at(1, self.homes[1], tol))
 
-    def scripted_action(self):
+    def expert_action(self):
         s, r = self.source, 1 - self.source
         obj = np.array(self.obj.position)
         targets, grips = [self.rests[0], self.rests[1]], [-1.0, -1.0]
@@ -1291,7 +1412,10 @@ class HandOverRollerEnv(_HandoffEnv):
     Departure (toy): the roller is a flat bar drawn from above that never turns, held at two
     fixed grasp points (pymunk pivot joints on both handles during the handoff)."""
 
-    spec_name = "HandOverRoller"
+    task = TaskSpec(
+        "HandOverRoller", "bimanual", "hand the roller over to the other side", 2,
+        ("reach", "carry_to_centre", "handoff", "carry_to_far_pad"), 56, benchmark_cue_lag=8,
+        holds=1, n_grippers=2, geometry_dim=BIMANUAL_GEOMETRY_DIM)
     object_half = ROLLER_HALF
     grasp_offsets = ((-ROLLER_HANDLE, 0.0), (ROLLER_HANDLE, 0.0))  # the left, the right handle
 
@@ -1311,7 +1435,7 @@ class HandOverRollerEnv(_HandoffEnv):
         return len(self._holders()) == 2 and self._at(0, self.handoff_pose(0), tol) and \
             self._at(1, self.handoff_pose(1), tol)
 
-    def scripted_action(self):
+    def expert_action(self):
         s, r = self.source, 1 - self.source
         obj = np.array(self.obj.position)
         targets, grips = [self.rests[0], self.rests[1]], [-1.0, -1.0]
@@ -1337,16 +1461,6 @@ class HandOverRollerEnv(_HandoffEnv):
         return np.array([*targets[0], grips[0], *targets[1], grips[1]], np.float32)
 
 
-ENV_CLASSES = {cls.spec_name: cls for cls in (MoveBlockOutAndBackEnv, CookAndReturnEnv,
-                                              MoveBlockToOtherGridEnv, MoveBlockToOppositeGridEnv,
-                                              PickFlashedBlockEnv, InspectLabelAndPlaceEnv,
-                                              HandOverPillBottleEnv, HandOverRollerEnv)}
-for _env_id, _spec in TASKS.items():
-    if _env_id not in gym.registry:
-        # No TimeLimit wrapper: the env truncates at TaskSpec.step_limit(cue_lag) itself.
-        gym.register(id=_env_id, entry_point=f"{__name__}:{ENV_CLASSES[_spec.name].__name__}")
-
-
 def intent_options(task: str) -> list[dict | None]:
     """Reset options that, with one seed (one layout), give every intent of the task once:
     ``[None]`` where one episode holds them all (back-and-forth: out and back), else one
@@ -1366,33 +1480,15 @@ def make_env(task: str, **kwargs) -> gym.Env:
 
 # ----------------------------------------------------------------------------- expert
 def expert_action(env: gym.Env) -> np.ndarray:
-    """The scripted expert's action for the env's true state (memoryless).
-
-    It reaches the object, closes over it, carries it straight to the destination of the
-    episode's current intent, opens, waits (``EXPERT_PAUSE_STEPS``, or while CookAndReturn's
-    item cooks), and repeats for
-    the return leg. Episodes differ by layout and start, so demos are multimodal across
+    """The scripted expert's action for the env's true state (memoryless): the task's own
+    ``expert_action`` (``AliasedTableEnv.expert_action``: reach, grasp, carry straight to the
+    destination of the episode's current intent, open, wait ``EXPERT_PAUSE_STEPS``, and again
+    for a return leg). Episodes differ by layout and start, so demos are multimodal across
     episodes, yet each episode commits to one continuation."""
     e: AliasedTableEnv = env.unwrapped
     if e._space is None:
         raise RuntimeError("expert_action: call env.reset() first (the episode has no state yet)")
-    if isinstance(e, _HandoffEnv):  # two grippers: the task's own script
-        return e.scripted_action()
-    hold = e.expert_hold()
-    if hold is not None:  # the stretch that makes the cue lag: stay (or go) there
-        grip = 1.0 if e.holding or e.grasp_while_holding else -1.0
-        return np.array([hold[0], hold[1], grip], np.float32)
-    agent = np.array(e.agent.position)
-    obj = np.array(e.obj.position)
-    if e.holding:
-        dest = e.next_destination()
-        if np.hypot(*(agent - dest)) < AT_TOL:
-            return np.array([dest[0], dest[1], -1.0], np.float32)  # arrived: release
-        return np.array([dest[0], dest[1], 1.0], np.float32)
-    waiting = isinstance(e, _BackAndForthEnv) and 0 < e.rested_on[1] < max(e.dwell, EXPERT_PAUSE_STEPS)
-    if waiting or np.hypot(*(agent - obj)) >= AT_TOL:
-        return np.array([obj[0], obj[1], -1.0], np.float32)  # reach (or pause, or let it cook)
-    return np.array([obj[0], obj[1], 1.0], np.float32)  # over the object: grasp
+    return e.expert_action()
 
 
 # ----------------------------------------------------------------------------- demos
@@ -1523,6 +1619,34 @@ def perturbed_action(action: np.ndarray, rng: np.random.Generator) -> np.ndarray
     return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 
+@dataclasses.dataclass
+class ExpertStep:
+    """One step of ``expert_steps``: the observation and info before the step, and the
+    expert's action. ``executed`` is what the env will execute: the expert's action unless the
+    consumer of the step replaces it (a perturbed demo, another policy's choice)."""
+
+    t: int  # steps taken since the generator started
+    obs: dict
+    info: dict
+    action: np.ndarray
+    executed: np.ndarray
+
+
+def expert_steps(env: gym.Env, obs: dict | None, info: dict) -> Iterator[ExpertStep]:
+    """Run the expert on ``env`` from its state now until the episode ends, one ``ExpertStep``
+    per step, yielded before the step is taken (``obs`` and ``info``: those the env returned
+    last, from ``reset`` or a step). After the last step the generator ends; the env's
+    ``is_success`` then says how the episode ended. The one expert-episode loop: demos,
+    filmstrips, the benchmarks and the notebooks all step the expert through it."""
+    for t in itertools.count():
+        action = expert_action(env)
+        step = ExpertStep(t, obs, info, action, action)
+        yield step
+        obs, _, terminated, truncated, info = env.step(step.executed)
+        if terminated or truncated:
+            return
+
+
 def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZE,
                        render_size: int | None = None, options: dict | None = None,
                        perturb: float = 0.0, cue_lag: int | None = None):
@@ -1540,21 +1664,16 @@ def run_expert_episode(task: str, seed: int, image_size: int = DEFAULT_IMAGE_SIZ
     env = make_env(task, **kwargs)
     obs, info = env.reset(seed=seed, options=options)
     noise = np.random.default_rng(seed)
-    records, success = [], False
-    while True:
-        action = expert_action(env)
-        rec = {"obs": obs, "action": action, "info": info, "geometry": env.unwrapped.geometry(),
-               "cue": env.unwrapped.cue_visible()}
+    records = []
+    for step in expert_steps(env, obs, info):
+        rec = {"obs": step.obs, "action": step.action, "info": step.info,
+               "geometry": env.unwrapped.geometry(), "cue": env.unwrapped.cue_visible()}
         if render_size:
             rec["frame"] = env.render()
         records.append(rec)
-        executed = action
         if perturb and noise.random() < perturb:
-            executed = perturbed_action(action, noise)
-        obs, _, terminated, truncated, info = env.step(executed)
-        if terminated or truncated:
-            success = bool(info["is_success"])
-            break
+            step.executed = perturbed_action(step.action, noise)
+    success = env.unwrapped.is_success
     env.close()
     return records, success
 

@@ -187,8 +187,10 @@ def test_cook_dwell_frames_are_identical_and_marked():
 
 def test_start_place_only_for_crossing_tasks():
     env = toy_env.make_env("MoveBlockOutAndBack")
-    with pytest.raises(ValueError, match="start_place.*only by the tasks whose intent is their start"):
+    with pytest.raises(ValueError, match="reset options 'start_place' on MoveBlockOutAndBack; accepted: None"):
         env.reset(seed=0, options={"start_place": 1})
+    with pytest.raises(ValueError, match=r"'start_place' on InspectLabelAndPlace; accepted: \{'label'"):
+        toy_env.make_env("InspectLabelAndPlace").reset(seed=0, options={"start_place": 1})
 
 
 @pytest.mark.parametrize("task_id", TASK_IDS)
@@ -552,3 +554,65 @@ def test_closed_loop_windows_must_be_a_bool():
     for bad in (0, 1, "yes", None):
         with pytest.raises(ValueError, match=r"closed_loop_windows=.*; accepted: True or False"):
             toy_env.make_env("PickFlashedBlock", closed_loop_windows=bad)
+
+
+# ----------------------------------------------------------------------------- adding a task
+@pytest.fixture
+def two_pad_task():
+    """A task of the test's own, added as every task is: one class. It is made known while the
+    test runs and forgotten after it, so the other tests see toy_env.TASKS as it was."""
+    tasks, families = list(toy_env.TASKS), toy_env.FAMILIES
+
+    class MoveBlockToPadEnv(toy_env.AliasedTableEnv):
+        """The block starts on the left pad and must go to the right one (one intent)."""
+
+        task = toy_env.TaskSpec("MoveBlockToPad", "single_goal", "move the block to the right pad", 1,
+                                ("reach", "carry", "placed"), 60, benchmark_cue_lag=1, holds=0)
+
+        def _sample_layout(self, rng):
+            return np.array([[-0.5, 0.0], [0.5, 0.0]]) + rng.uniform(-0.1, 0.1, size=2), 0
+
+        def _is_success(self):
+            return bool(self.rested_on[1] > 0)
+
+        def current_intent(self):
+            return 0
+
+        def intent_destinations(self):
+            return self.places[[1]]
+
+        def _phase(self):
+            return 2 if self.rested_on[1] > 0 else int(self.holding)
+
+    yield "IntentVLAMini/MoveBlockToPad-v0"
+    toy_env.unregister_task("MoveBlockToPad")
+    assert list(toy_env.TASKS) == tasks and toy_env.FAMILIES == families
+    assert "MoveBlockToPad" not in toy_env.ENV_CLASSES
+    assert "IntentVLAMini/MoveBlockToPad-v0" not in gym.registry
+
+
+def test_a_task_is_added_by_one_class(two_pad_task):
+    assert toy_env.resolve_task("MoveBlockToPad") == two_pad_task
+    assert "single_goal" in toy_env.FAMILIES
+    env = gym.make(two_pad_task).unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=False)
+    assert toy_env.intent_options(two_pad_task) == [None]
+    records, success = toy_env.run_expert_episode("MoveBlockToPad", 3)
+    assert success and [r["info"]["phase"] for r in records][-1] == 1
+    demos = toy_env.collect_demos("MoveBlockToPad", 3, seed=1, image_size=32)
+    assert demos.n_episodes == 3 and demos.instruction == "move the block to the right pad"
+    assert demos.actions.shape == (len(demos), 3) and not demos.ambiguous.any()
+
+
+def test_a_second_class_for_a_known_task_or_one_without_a_spec_is_refused():
+    spec = toy_env.TASKS[toy_env.resolve_task("CookAndReturn")]
+    tasks = list(toy_env.TASKS)
+    with pytest.raises(ValueError, match="declares task 'CookAndReturn', which CookAndReturnEnv already"):
+        type("CookAgainEnv", (toy_env.AliasedTableEnv,), {"task": spec})
+    with pytest.raises(TypeError, match=r"NoSpecEnv.task = 'CookAndReturn'; accepted: a TaskSpec"):
+        type("NoSpecEnv", (toy_env.AliasedTableEnv,), {"task": "CookAndReturn"})
+    assert list(toy_env.TASKS) == tasks
+    with pytest.raises(TypeError, match="_BackAndForthEnv declares no task"):
+        toy_env._BackAndForthEnv()
