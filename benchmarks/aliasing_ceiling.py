@@ -47,50 +47,42 @@ def plausible_destinations(env) -> np.ndarray:
     return np.array(keep if keep else range(len(dests)))
 
 
-def run_expert_to_the_end(env, info) -> bool:
-    while not info["is_success"]:
-        _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
-        if terminated or truncated:
-            break
-    return bool(info["is_success"])
-
-
-def uncommitted_wait_episode(env, n_action_steps: int, rng: np.random.Generator) -> bool:
+def uncommitted_wait_episode(env, obs: dict, info: dict, n_action_steps: int, rng: np.random.Generator) -> bool:
     """Multi-goal and bimanual tasks: while the frame is ambiguous (the wait before and after
     the cue; the handoff wait) the policy re-draws an intent uniformly at every decision; when
     the expert would go on, it goes for the drawn one. A wrong draw fails: the frame then shows
     a carry (or a grasp) the demos always finish, so nothing sends the policy back (the episode
-    is counted lost)."""
+    is counted lost). A right one acts as the expert to the end. ``obs`` and ``info``: those of
+    the env's reset."""
     u = env.unwrapped
-    drawn, info = None, u._info()
-    for t in range(u.max_episode_steps):
-        if info["ambiguous"] and (t % n_action_steps == 0 or drawn is None):
+    drawn, decided = None, False
+    for step in toy_env.expert_steps(env, obs, info):
+        if decided:
+            continue
+        if step.info["ambiguous"] and (step.t % n_action_steps == 0 or drawn is None):
             drawn = int(rng.integers(u.task.num_intents))
         if u.hold_done:  # the expert goes on from this frame: the policy goes for its draw
             if drawn != u.current_intent():
                 return False
-            return run_expert_to_the_end(env, info)
-        _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
-        if terminated or truncated:
-            return bool(info["is_success"])
-    return False
+            decided = True
+    return u.is_success
 
 
 def uncommitted_episode(task_id: str, seed: int, n_action_steps: int, rng: np.random.Generator) -> bool:
+    """One episode of the uncommitted expert (see the module docstring) from reset ``seed``."""
     env = toy_env.make_env(task_id)
-    env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
     u = env.unwrapped
     if u.task.family in ("multi_goal", "bimanual"):
-        return uncommitted_wait_episode(env, n_action_steps, rng)
+        return uncommitted_wait_episode(env, obs, info, n_action_steps, rng)
     dest, waiting = None, None
-    for t in range(toy_env.TASKS[task_id].max_episode_steps):
-        expert = toy_env.expert_action(env)
-        decision = t % n_action_steps == 0
+    for step in toy_env.expert_steps(env, obs, info):
+        decision = step.t % n_action_steps == 0
         if u.holding:
             if decision or dest is None:
                 dest = u.intent_destinations()[rng.choice(plausible_destinations(u))]
             arrived = np.hypot(*(np.array(u.agent.position) - dest)) < toy_env.AT_TOL
-            action = np.r_[dest, -1.0 if arrived else 1.0]
+            step.executed = np.r_[dest, -1.0 if arrived else 1.0]
         else:
             dest = None
             in_dwell = u.task.name == "CookAndReturn" and u._on_skillet()
@@ -98,11 +90,9 @@ def uncommitted_episode(task_id: str, seed: int, n_action_steps: int, rng: np.ra
                 waiting = None
             elif decision or waiting is None:
                 waiting = bool(rng.integers(2))  # wait, or take it back now
-            action = np.r_[u.obj.position, -1.0 if waiting else 1.0] if in_dwell else expert
-        _, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            return bool(info["is_success"])
-    return False
+            if in_dwell:
+                step.executed = np.r_[u.obj.position, -1.0 if waiting else 1.0]
+    return u.is_success
 
 
 @cli_checks.command

@@ -81,15 +81,17 @@ def staging_point(task_id: str, seed: int) -> np.ndarray:
 
 
 def expert_episode(task_id: str, seed: int, cue_lag: int) -> dict:
-    """One expert episode, with the fields ``still_frames`` and ``dwell`` read."""
+    """One expert episode, with the fields ``still_frames`` and ``dwell`` read: the state after
+    each step, as ``failure_traces.traced_episode`` records a policy's."""
     env = toy_env.make_env(task_id, cue_lag=cue_lag)
-    env.reset(seed=seed)
-    u, steps = env.unwrapped, []
-    while True:
-        _, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
-        steps.append({"agent": np.array(u.agent.position), "holding": u.holding})
-        if terminated or truncated:
-            return {"steps": steps, "success": bool(info["is_success"])}
+    obs, info = env.reset(seed=seed)
+    u = env.unwrapped
+
+    def state() -> dict:
+        return {"agent": np.array(u.agent.position), "holding": u.holding}
+
+    before = [state() for _ in toy_env.expert_steps(env, obs, info)]
+    return {"steps": before[1:] + [state()], "success": u.is_success}
 
 
 def summary(eps: list[dict], stages: list[np.ndarray]) -> dict:

@@ -415,18 +415,13 @@ def _expert_replay(task_id: str, seed: int, policies: dict, options: dict | None
     for p in policies.values():
         p.eval()
         p.reset()
-    t = 0
     try:
-        while True:
-            pobs = evaluation.policy_obs(obs, info, spec.instruction)
-            yield t, env, pobs, info
+        for step in toy_env.expert_steps(env, obs, info):
+            pobs = evaluation.policy_obs(step.obs, step.info, spec.instruction)
+            yield step.t, env, pobs, step.info
             for p in policies.values():
                 with torch.random.fork_rng():
                     p.select_action(pobs)
-            obs, _, terminated, truncated, info = env.step(toy_env.expert_action(env))
-            t += 1
-            if terminated or truncated:
-                break
     finally:
         env.close()
 
