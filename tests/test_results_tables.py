@@ -1,0 +1,40 @@
+"""The results tables and the README's headline are what benchmarks/render_results.py makes of
+the records: no number of the default run or the seed table is typed by hand."""
+import os
+
+from benchmarks import render_results as rr
+
+
+def test_docs_results_tables_are_rendered_from_the_records():
+    job, table, dev = rr.load(rr.DEFAULT_JOB), rr.load(rr.SEED_TABLE), rr.load(rr.DEVELOPMENT)
+    with open(rr.TABLES_MD) as f:
+        assert f.read() == rr.tables_md(job, table, dev), "run: python benchmarks/render_results.py"
+
+
+def test_readme_blocks_are_rendered_from_the_records():
+    job, table = rr.load(rr.DEFAULT_JOB), rr.load(rr.SEED_TABLE)
+    with open(rr.README) as f:
+        text = f.read()
+    for name in rr.BLOCKS:
+        assert f"<!-- rendered: {name} -->" in text and f"<!-- end rendered: {name} -->" in text, name
+    assert text == rr.render_readme(text, job, table), "run: python benchmarks/render_results.py"
+
+
+def test_the_headline_is_three_sentences_of_record_numbers():
+    table = rr.load(rr.SEED_TABLE)
+    sentences = rr.headline(table)
+    assert len(sentences) == 3
+    intent = [r["p_switch_model"] for r in table["records"] if r["policy"] == "intent"]
+    assert f"P_switch at most {max(intent):.2f}" in sentences[1]
+
+
+def test_check_mode_agrees():
+    assert rr.main(["--check"]) == 0
+
+
+def test_transcribed_records_say_so():
+    dev = rr.load(rr.DEVELOPMENT)
+    for t in dev["tables"]:
+        assert t["source"].startswith("transcribed from the README") and t["command"] in t["source"]
+        assert all(len(row) == len(t["columns"]) for row in t["rows"]), t["name"]
+    assert os.path.exists(rr.DEFAULT_JOB)
