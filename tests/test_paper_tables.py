@@ -496,16 +496,68 @@ def test_committed_tables_render_from_the_committed_records():
             assert line in text, (name, line)
 
 
-def test_readme_paper_tables_are_the_committed_ones():
-    readme = open(os.path.join(os.path.dirname(RESULTS), "..", "README.md")).read()
-    section = readme[readme.index("## The paper's tables at toy scale"):]
-    section = section[: section.index("\n## ", 5)]
-    text = open(os.path.join(RESULTS, "tables.md")).read()
-    lines = [line for line in section.splitlines() if line.startswith("| ") and "---" not in line
-             and not line.startswith("| row |") and not line.startswith("| task |") and not line.startswith("| model |")]
-    assert len(lines) >= 7
-    for line in lines:
-        assert line in text, line
+DOCS = os.path.join(os.path.dirname(os.path.dirname(RESULTS)), "docs")
+README = os.path.join(os.path.dirname(os.path.dirname(RESULTS)), "README.md")
+
+
+def docs_text(name: str) -> str:
+    with open(os.path.join(DOCS, name)) as f:
+        return f.read()
+
+
+def test_the_documentation_links_the_rendered_tables_instead_of_copying_them():
+    """tables.md has one home: no row of it is copied into the README or a docs page."""
+    rows = {line for line in open(os.path.join(RESULTS, "tables.md")).read().splitlines()
+            if line.startswith("| ") and "---" not in line and not line.startswith(("| row |", "| task |", "| model |"))}
+    assert len(rows) >= 7
+    for path in [README] + [os.path.join(DOCS, n) for n in os.listdir(DOCS) if n.endswith(".md")]:
+        text = open(path).read()
+        for line in rows:
+            assert line not in text, (os.path.basename(path), line)
+    assert "results/paper_tables/tables.md" in open(README).read()
+    assert "(noise.md)" in docs_text("paper_tables.md")
+
+
+# docs/paper_tables.md sums the claim lines up in words; each phrase there stands for the
+# claim line of tables.md that starts with the key, and must have that line's verdict.
+VERDICTS = {
+    "reproduces": ["4-of-16 above last-4 on the lagged tasks", "oracle at or above every other row",
+                   "every history row and the oracle above frame-only",
+                   "+ last 4 raw frames (reach 4)", "IntentVLA-mini (K = 16) (reach 16)",
+                   "IntentVLA-mini, K = 24 (reach 24)"],
+    "within noise, not resolved": ["frame-only and last-4 within noise", "IntentVLA-mini above 4-of-16",
+                                   "frame-only < MemoryVLA-style bank < IntentVLA-mini",
+                                   "frame-only ~ current-frame-only < fusion only < full", "K = 16 best on average",
+                                   "vggt_mini above the cnn encoder", "+ 4 raw frames of the last 16 (reach 16)"],
+    "does NOT reproduce": ["IntentVLA-mini, K = 8 (reach 8)"],
+}
+
+
+def test_the_verdicts_in_words_are_the_claim_lines():
+    claims = [line.lstrip(" -") for line in open(os.path.join(RESULTS, "tables.md")).read().splitlines()
+              if line.lstrip().startswith("- ") and "**" in line]
+    for verdict, keys in VERDICTS.items():
+        for key in keys:
+            line = [c for c in claims if c.startswith(key)]
+            assert len(line) == 1, key
+            assert line[0].split("**")[1] == verdict, (key, line[0])
+    counted = sum(len(keys) for keys in VERDICTS.values())
+    assert counted == len([c for c in claims if not c.startswith("each window above frame-only")])
+    summary = docs_text("paper_tables.md")
+    for verdict in ("**Reproduce**", "**Within noise, not resolved**", "**Does NOT reproduce**"):
+        assert verdict in summary
+
+
+def test_the_icc_summary_is_the_icc_table():
+    """'falls on back-and-forth, rises on crossing-path, about level on the task average'."""
+    lines = open(os.path.join(RESULTS, "tables.md")).read().splitlines()
+
+    def mean_change(task):
+        row = next(line for line in lines if line.startswith(f"| {task} |"))
+        return float(row.split("|")[2].split("(")[1].split("%")[0])
+
+    assert mean_change("back_and_forth") < 0 < mean_change("crossing_path")
+    assert abs(mean_change("all tasks")) <= 5
 
 
 @pytest.mark.slow
@@ -524,16 +576,17 @@ def test_one_job_of_the_main_table_reproduces_its_record(tmp_path, monkeypatch):
         assert abs(r["success_rate"] - stored["success_rate"]) <= 0.15, r["task"]
 
 
-def test_readme_per_seed_lag_sweep_lines_are_the_committed_records():
-    """The README's one-seed lag-sweep lines (seed 12, which parts from the others) are the
-    committed records' success, row by row and lag by lag."""
-    readme = open(os.path.join(os.path.dirname(RESULTS), "..", "README.md")).read()
-    head = readme.index("**Seed 12 alone.**")
-    block = readme[head: readme.index("\n\n", readme.index("\n- ", head))]
+def test_the_per_seed_lag_sweep_lines_are_the_committed_records():
+    """docs/paper_tables.md's one-seed lag-sweep lines (seed 12, which parts from the others) are
+    the committed records' success, row by row and lag by lag."""
+    text = docs_text("paper_tables.md")
+    head = text.index("**Seed 12 alone.**")
+    block = text[head: text.index("\n\n", text.index("\n- ", head))]
     table = pt.TABLES["lag_sweep"]
     labels = {pt.ROWS[name].label: name for name in table.rows}
     lines = [line[2:] for line in block.splitlines() if line.startswith("- ")]
     assert len(lines) == len(table.rows)
+    assert "L = " + " / ".join(str(lag) for lag in table.cue_lags) + " on seed 12" in block
     for line in lines:
         label, values = line.rsplit(": ", 1)
         assert len(values.split(" / ")) == len(table.cue_lags), label

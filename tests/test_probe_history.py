@@ -1,5 +1,6 @@
 """Tests of benchmarks/probe_history.py: the decision rows it probes, the probe itself, and the
-README's probe table against the committed results."""
+probe table of docs/paper_tables.md against the committed record
+(results/paper_tables/probe_history_multi_goal.json)."""
 import json
 import os
 
@@ -37,13 +38,21 @@ def test_swapped_window_comes_from_a_decision_with_another_intent():
     assert len(set(other[y == 0].tolist())) > 1  # spread over the partners, not always the first
 
 
-def test_readme_probe_table_is_the_committed_one():
+def test_docs_probe_table_is_the_committed_record():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     saved = json.load(open(os.path.join(root, "results", "paper_tables", "probe_history_multi_goal.json")))
-    readme = open(os.path.join(root, "README.md")).read()
+    text = open(os.path.join(root, "docs", "paper_tables.md")).read()
     keys = ("chance", "current frame, g_phi tokens", "window, pixels g_phi sees", "window, g_phi per-frame",
             "window, U_t", "e_t", "fusion's addition", "chunk toward the intent", "chunk, swapped history")
     for r in saved["results"]:
         line = f"  | {r['task'].split('/')[-1].removesuffix('-v0')} | " + " | ".join(f"{r[k]:.2f}" for k in keys) + " |"
-        assert line in readme, line
-    assert saved["command"] in readme.replace("\n  ", " ")
+        assert line in text, line
+    assert saved["command"] in text.replace("\n  ", " ")
+    # what the prose says of the record: the label is kept in U_t, the chunk is at chance both
+    # ways, and the gate is at its initial value sigma(0)
+    label = next(r for r in saved["results"] if "InspectLabel" in r["task"])
+    assert label["window, U_t"] > 0.9 and abs(label["chunk toward the intent"] - 0.5) < 0.05
+    assert abs(label["chunk, swapped history"] - 0.5) < 0.05
+    assert all(abs(r["gate sigma(alpha)"] - 0.5) < 0.01 for r in saved["results"])
+    flash = next(r for r in saved["results"] if "PickFlashed" in r["task"])
+    assert flash["window, U_t"] < flash["window, pixels g_phi sees"]

@@ -1,10 +1,14 @@
-"""Slow: rerun the README's main job and the first seed of its seed table, and check their
-numbers (about 5 + 7 minutes on 2 cores).
+"""The default run's and the seed table's numbers, from their records; slow: rerun the default
+job and the first report seed and compare with those records (about 5 + 7 minutes on 2
+cores).
 
     .venv/bin/python -m pytest -m slow tests/test_readme_numbers.py
 
-Training is deterministic for a seed on one machine; the tolerance covers other thread counts
-and CPUs (kernels sum in other orders, and a closed loop amplifies tiny differences)."""
+The records are results/default_job/records.json (made by running the default job) and
+results/seed_table/records.json (transcribed, each record naming the command that made it);
+the README and docs/results_tables.md render them (tests/test_results_tables.py). Training is
+deterministic for a seed on one machine; the tolerance covers other thread counts and CPUs
+(kernels sum in other orders, and a closed loop amplifies tiny differences)."""
 import json
 import os
 
@@ -13,72 +17,78 @@ import pytest
 import train_toy as tt
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEFAULT_JOB = os.path.join(ROOT, "results", "default_job", "records.json")
+SEED_TABLE = os.path.join(ROOT, "results", "seed_table", "records.json")
+TASKS = ("MoveBlockOutAndBack", "MoveBlockToOtherGrid")
 
 
-def readme_table() -> dict:
-    """The README's "Results of the default run" table (seed 0): success and model P_switch per
-    (policy, task), read from the README itself so that the numbers live in one place."""
-    with open(os.path.join(ROOT, "README.md")) as f:
-        text = f.read()
-    section = text[text.index("### Results of the default run"):]
-    section = section[:section.index("\n\n", section.index("| task | policy |"))]
-    rows = {}
-    for line in section.splitlines():
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if len(cells) == 8 and cells[1] in ("frame", "intent"):  # not the ablation rows
-            rows[(cells[1], cells[0])] = dict(success_rate=float(cells[2].split()[0]),
-                                               p_switch_model=float(cells[5]))
-    return rows
+def short(task: str) -> str:
+    return task.split("/")[1].removesuffix("-v0")
 
 
-def test_the_readme_table_is_readable():
-    rows = readme_table()
-    assert set(rows) == {(p, t) for p in ("frame", "intent")
-                         for t in ("MoveBlockOutAndBack", "MoveBlockToOtherGrid")}
+def default_job() -> dict:
+    with open(DEFAULT_JOB) as f:
+        return json.load(f)
+
+
+def default_table() -> dict:
+    """Success and model P_switch per (policy, task) of the default run (seed 0), without the
+    history ablations."""
+    return {(r["policy"], short(r["task"])): dict(success_rate=r["success_rate"], p_switch_model=r["p_switch_model"])
+            for r in default_job()["records"] if (r.get("history_ablation") or "none") == "none"}
+
+
+def test_the_default_job_records_are_the_default_job():
+    job = default_job()
+    rows = default_table()
+    assert set(rows) == {(p, t) for p in ("frame", "intent") for t in TASKS}
+    assert job["seed"] == tt.TrainConfig().seed == 0 and job["command"] == "python train_toy.py --out runs/default"
+    for r in job["records"]:
+        assert r["seed"] == 0 and r["n_episodes"] == tt.TrainConfig().eval_episodes
     for row in rows.values():
         assert 0.0 <= row["success_rate"] <= 1.0 and 0.0 <= row["p_switch_model"] <= 1.0
+    ablations = {r.get("history_ablation") for r in job["records"] if r["policy"] == "intent"}
+    assert ablations == {"none", "shuffle", "blank"}
 
 
 TOLERANCE = dict(success_rate=0.15, p_switch_model=0.1)
 
 
 @pytest.mark.slow
-def test_default_run_reproduces_the_readme_table(tmp_path, monkeypatch):
+def test_default_run_reproduces_its_records(tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)
     records = tt.run(tt.TrainConfig(out=str(tmp_path / "default"), figures=False))
     with open(tmp_path / "default" / tt.RESULTS_FILE) as f:
-        assert json.load(f)  # the file the README documents was written
-    got = {(r["policy"], r["task"].split("/")[1].removesuffix("-v0")): r for r in records}
-    for key, expected in readme_table().items():
+        assert json.load(f)  # the file the documentation describes was written
+    got = {(r["policy"], short(r["task"])): r for r in records}
+    for key, expected in default_table().items():
         for metric, value in expected.items():
             assert abs(got[key][metric] - value) <= TOLERANCE[metric], (key, metric, got[key][metric], value)
 
 
-def readme_seed_table() -> tuple[list[int], dict]:
-    """The README's table over seeds: its seeds, and per (policy, task) the success and model
-    P_switch of every seed (read from the README, as ``readme_table``)."""
-    with open(os.path.join(ROOT, "README.md")) as f:
-        lines = f.read().splitlines()
-    head = next(i for i, line in enumerate(lines) if line.startswith("| task | policy | success, seeds"))
-    seeds = [int(x) for x in lines[head].split("|")[3].split("seeds")[1].split("(")[0].split("/")]
+def seed_table() -> tuple[list[int], dict]:
+    """The report seeds, and per (policy, task) the success and model P_switch of every seed,
+    in the seeds' order."""
+    with open(SEED_TABLE) as f:
+        table = json.load(f)
+    seeds = table["seeds"]
     rows = {}
-    for line in lines[head + 2:]:
-        if not line.startswith("|"):
-            break
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        success = [float(x) for x in cells[2].split("(")[0].split("/")]
-        p_switch = [float(x) for x in cells[3].split("/")]
-        rows[(cells[1], cells[0])] = dict(success_rate=success, p_switch_model=p_switch)
-    return seeds, rows
+    for r in table["records"]:
+        row = rows.setdefault((r["policy"], short(r["task"])), dict(success_rate={}, p_switch_model={}))
+        for metric in row:
+            row[metric][r["seed"]] = r[metric]
+    return seeds, {key: {m: [v[s] for s in seeds] for m, v in row.items()} for key, row in rows.items()}
 
 
-def test_the_readme_seed_table_is_readable():
-    seeds, rows = readme_seed_table()
+def test_the_seed_table_records_are_readable_and_say_where_they_come_from():
+    seeds, rows = seed_table()
     assert len(seeds) >= 5 and not {0, 1, 2, 3, 4} & set(seeds)  # none a development seed
-    assert set(rows) == {(p, t) for p in ("frame", "intent", "oracle")
-                         for t in ("MoveBlockOutAndBack", "MoveBlockToOtherGrid")}
-    for row in rows.values():
-        assert all(len(v) == len(seeds) for v in row.values())
+    assert set(rows) == {(p, t) for p in ("frame", "intent", "oracle") for t in TASKS}
+    with open(SEED_TABLE) as f:
+        table = json.load(f)
+    for r in table["records"]:
+        assert r["source"].startswith("transcribed from the README seed table, made by ")
+        assert f"--seed {r['seed']}" in r["command"] and "--policies frame,intent,oracle" in r["command"]
 
 
 # The oracle is given what the history can only infer, so it should lose nothing against
@@ -89,13 +99,39 @@ ORACLE_LOSS_SLACK = 0.02
 ORACLE_SUCCESS_SLACK = 0.06
 
 
+def test_the_recorded_seed_table_keeps_the_oracle_a_ceiling():
+    """What docs/results.md says of the recorded seeds, from the records."""
+    seeds, rows = seed_table()
+    with open(SEED_TABLE) as f:
+        table = json.load(f)
+    loss = {(r["policy"], r["seed"]): r["held_out_loss"] for r in table["held_out_loss"]}
+    frame_low = table["held_out_loss_frame_range"]["low"]
+    for i, seed in enumerate(seeds):
+        assert loss[("oracle", seed)] <= loss[("intent", seed)] < frame_low  # below IntentVLA-mini's on every seed
+        for task in TASKS:
+            best = max(rows[(p, task)]["success_rate"][i] for p in ("frame", "intent"))
+            assert rows[("oracle", task)]["success_rate"][i] >= best - ORACLE_SUCCESS_SLACK - 1e-9, (seed, task)
+    # "misses on seed 5" and "reaches 85% on both tasks on seeds 6-9"; "below it on
+    # MoveBlockToOtherGrid on seeds 7, 8 and 9"
+    reach = [all(rows[("intent", t)]["success_rate"][i] >= 0.85 for t in TASKS) for i in range(len(seeds))]
+    assert [s for s, ok in zip(seeds, reach) if not ok] == [5]
+    below = [s for i, s in enumerate(seeds) if rows[("oracle", TASKS[1])]["success_rate"][i]
+             < rows[("intent", TASKS[1])]["success_rate"][i]]
+    assert below == [7, 8, 9]
+    assert all(rows[("oracle", TASKS[0])]["success_rate"][i] >= rows[("intent", TASKS[0])]["success_rate"][i]
+               for i in range(len(seeds)))
+    for i in range(len(seeds)):  # frame-only's P_switch within 0.15 of 1 - 1/M on every seed
+        for t in TASKS:
+            assert abs(rows[("frame", t)]["p_switch_model"][i] - 0.5) <= 0.15
+
+
 @pytest.mark.slow
 def test_first_seed_of_the_seed_table_reproduces_and_the_oracle_is_a_ceiling(tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)
-    seeds, expected = readme_seed_table()
+    seeds, expected = seed_table()
     out = tmp_path / f"seed{seeds[0]}"
     records = tt.run(tt.TrainConfig(policies="frame,intent,oracle", seed=seeds[0], out=str(out), figures=False))
-    got = {(r["policy"], r["task"].split("/")[1].removesuffix("-v0")): r for r in records}
+    got = {(r["policy"], short(r["task"])): r for r in records}
     for key, row in expected.items():
         for metric, values in row.items():
             assert abs(got[key][metric] - values[0]) <= TOLERANCE[metric], (key, metric, got[key][metric], values[0])
@@ -104,6 +140,6 @@ def test_first_seed_of_the_seed_table_reproduces_and_the_oracle_is_a_ceiling(tmp
         with open(out / variant / "train_log.json") as f:
             held_out[variant] = json.load(f)["held_out_loss"][-1]
     assert held_out["oracle"] <= held_out["intent"] + ORACLE_LOSS_SLACK < held_out["frame"], held_out
-    for task in ("MoveBlockOutAndBack", "MoveBlockToOtherGrid"):
+    for task in TASKS:
         best_other = max(got[(v, task)]["success_rate"] for v in ("frame", "intent"))
-        assert got[("oracle", task)]["success_rate"] >= best_other - ORACLE_SUCCESS_SLACK, task
+        assert got[("oracle", task)]["success_rate"] >= best_other - ORACLE_SUCCESS_SLACK - 1e-9, task
