@@ -52,3 +52,14 @@ def test_the_flops_output_is_linked_not_copied_and_every_variant_differs():
         assert row.count(" same") == 1 and row.count(" diff ") == 2, row
     for row in rows:  # linked, not copied
         assert row not in text, row
+
+
+def test_the_paper_tables_budget_misses_are_misses(capsys):
+    """docs/paper_tables.md: the suite misses 'the main and window tables on three seeds within
+    90 minutes and the whole suite within 4 hours on 2 cores'."""
+    text = " ".join(open(os.path.join(ROOT, "docs", "paper_tables.md")).read().split())
+    assert "misses the targets of the main and window tables on three seeds within 90 minutes" in text
+    assert "the whole suite within 4 hours on 2 cores" in text
+    wall = lambda lines: int(lines[4].split(": ")[1].split(" min")[0])  # noqa: E731
+    assert wall(printed(capsys, ARGVS[0])) > 4 * 60
+    assert wall(printed(capsys, ARGVS[1])) > 90  # one seed of the two tables already
