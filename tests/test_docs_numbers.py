@@ -70,3 +70,50 @@ def test_the_model_defaults_the_model_page_names():
     assert cfg.num_inference_steps == 4 and "`euler_sample` (4 steps)" in text
     assert cfg.gate_init == 0.0 and "(alpha starts at 0)" in text
     assert cfg.history_k == 16 and "(K = 16)" in prose("README.md") + prose("docs", "paper_tables.md")
+
+
+def kept_table(name: str) -> dict[str, dict[str, float]]:
+    """A benchmark's kept output under results/: per task (first column), its named columns."""
+    lines = [line.split() for line in read("results", name).split("```")[1].strip().splitlines()]
+    head = next(i for i, cells in enumerate(lines) if cells and cells[0] == "task")
+    cols = lines[head][1:]
+    def number(cell):
+        try:
+            return float(cell)
+        except ValueError:
+            return cell  # an interval "lo-hi"
+    return {cells[0]: dict(zip(cols, map(number, cells[1:]))) for cells in lines[head + 1:]}
+
+
+def test_what_docs_tasks_says_of_the_window_coverage_is_the_kept_output():
+    """'last-4 cannot recover the held stretches of the lag-8 tasks, 16 consecutive frames can;
+    on PickFlashedBlock the flash falls between the samples of 4-of-16 ... while 16 consecutive
+    frames see it; on MoveBlockToOppositeGrid only K = 24 (or the whole episode) recovers every
+    row; on the bimanual tasks ... 8 frames reach the last frame before it'."""
+    cov = kept_table("window_coverage.md")
+    assert set(cov) == {spec.name for spec in toy_env.TASKS.values()}
+    for name, row in cov.items():
+        assert row["L"] == next(s.benchmark_cue_lag for s in toy_env.TASKS.values() if s.name == name)
+        assert row["frame"] == 0.0
+    for name in ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "HandOverPillBottle", "HandOverRoller"):
+        assert cov[name]["last4"] < 1.0 == cov[name]["last16"], name
+    for name in ("HandOverPillBottle", "HandOverRoller"):
+        assert cov[name]["last8"] == 1.0
+    assert cov["PickFlashedBlock"]["4of16"] < 0.5 < cov["PickFlashedBlock"]["last16"]
+    opposite = cov["MoveBlockToOppositeGrid"]
+    assert opposite["last16"] < 1.0 == opposite["last24"] == opposite["full"]
+
+
+def test_what_the_results_page_says_of_the_aliasing_ceiling_is_the_kept_output():
+    """docs/results.md: frame-only 'succeeds about as often as an uncommitted expert does'
+    (within the expert's 95% interval widened by the default run's own)."""
+    import json
+    ceiling = kept_table("aliasing_ceiling.md")
+    assert set(ceiling) == {spec.name for spec in toy_env.TASKS.values()}
+    with open(os.path.join(ROOT, "results", "default_job", "records.json")) as f:
+        job = json.load(f)
+    for r in job["records"]:
+        if r["policy"] == "frame" and (r.get("history_ablation") or "none") == "none":
+            name = r["task"].split("/")[1].removesuffix("-v0")
+            lo, hi = r["success_ci"]
+            assert lo <= ceiling[name]["success"] <= hi, name
