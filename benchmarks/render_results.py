@@ -157,7 +157,8 @@ def tables_md(job: dict, table: dict, dev: dict) -> str:
         f"`{cmd}` (seed {job['seed']}); the ablation rows: "
         + ", ".join(f"`{c}`" for c in job["ablation_commands"])
         + ". ICC-L2 and P_switch inside the ambiguity windows; pairs = consecutive in-window decisions "
-          f"in the {default_rows(job)[('frame', TASKS[0])]['n_episodes']} episodes per task.",
+          f"in the {default_rows(job)[('frame', TASKS[0])]['n_episodes']} episodes per task."
+        + (f" Source: {job['source'].split(', made by')[0]}." if "source" in job else ""),
         "",
         *default_table(job),
         "",

@@ -118,6 +118,9 @@ def test_the_recorded_seed_table_keeps_the_oracle_a_ceiling():
     below = [s for i, s in enumerate(seeds) if rows[("oracle", TASKS[1])]["success_rate"][i]
              < rows[("intent", TASKS[1])]["success_rate"][i]]
     assert below == [7, 8, 9]
+    gaps = {round(50 * (rows[("intent", TASKS[1])]["success_rate"][seeds.index(s)]
+                        - rows[("oracle", TASKS[1])]["success_rate"][seeds.index(s)])) for s in below}
+    assert gaps <= {2, 3}  # "2-3 episodes in 50"
     assert all(rows[("oracle", TASKS[0])]["success_rate"][i] >= rows[("intent", TASKS[0])]["success_rate"][i]
                for i in range(len(seeds)))
     for i in range(len(seeds)):  # frame-only's P_switch within 0.15 of 1 - 1/M on every seed
