@@ -51,6 +51,20 @@ def test_the_default_job_records_are_the_default_job():
     assert ablations == {"none", "shuffle", "blank"}
 
 
+def test_what_docs_results_says_of_the_default_run_is_its_records():
+    """Frame-only's model P_switch at 1 - 1/M; IntentVLA-mini committed and successful on most
+    episodes; blanked, no success and more switching than chance; shuffled, less success and
+    more switching than with its own history."""
+    rows = {(r["policy"], r.get("history_ablation") or "none", short(r["task"])): r for r in default_job()["records"]}
+    for task in TASKS:
+        frame, intent = rows[("frame", "none", task)], rows[("intent", "none", task)]
+        blank, shuffle = rows[("intent", "blank", task)], rows[("intent", "shuffle", task)]
+        assert abs(frame["p_switch_model"] - frame["p_switch_theory"]) <= 0.1, task
+        assert intent["p_switch_model"] <= 0.05 and intent["success_rate"] >= 0.75, task
+        assert blank["success_rate"] == 0.0 and blank["p_switch_model"] > blank["p_switch_theory"], task
+        assert shuffle["success_rate"] < intent["success_rate"] and shuffle["p_switch_model"] >= intent["p_switch_model"], task
+
+
 TOLERANCE = dict(success_rate=0.15, p_switch_model=0.1)
 
 
