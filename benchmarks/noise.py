@@ -239,12 +239,15 @@ def render_doc(measurements: list[dict], records: list[dict]) -> str:
         return "-" if x is None or x != x else f"{x:.{d}f}"
 
     out = ["# The suite's noise, and the episodes and seeds a claim needs", "",
-           "Answers: how far apart two runs of one cell of the paper tables can land, from which of three causes, "
+           "*How far apart two runs of one cell of the paper tables can land, from which of three causes, "
            "and how many evaluation episodes and seeds a claim needs for a noise band of about "
-           f"±{TARGET_BAND:.2f}.", "",
-           "Rendered by `python -m benchmarks.noise --render` from `results/noise/measurements.json` (made by "
+           f"±{TARGET_BAND:.2f}.*", "",
+           "Rendered by `python -m benchmarks.noise --render` from "
+           "[results/noise/measurements.json](../results/noise/measurements.json) (made by "
            "`python -m benchmarks.noise`, which trains what is missing) and the suite's records "
-           "(`results/paper_tables/records.json`). Nothing here is typed by hand.", "",
+           "([results/paper_tables/records.json](../results/paper_tables/records.json)); nothing here is typed "
+           "by hand. The claim lines of [tables.md](../results/paper_tables/tables.md) print each band in the "
+           "two parts below; how to read them: [paper_tables.md](paper_tables.md).", "",
            "## Three parts, side by side", "",
            f"Each cell below is one trained policy (seed {CELLS[0].seed}, {STEPS} steps) evaluated on {EPISODE_SETS} "
            f"disjoint sets of {SET_EPISODES} episodes per task (set 0: the suite's own episodes), the same job "
@@ -268,16 +271,24 @@ def render_doc(measurements: list[dict], records: list[dict]) -> str:
             "part alone; *record, same seed* against *set 0*: the committed evaluation of this seed and this "
             "machine's re-run of it.", ""]
     if same:
-        out.append(f"This machine reproduces the committed record of the same seed and thread count on {reproduced} "
-                   f"of {len(same)} cells.")
+        kept = {r.get("threads") for r in records if r["seed"] == CELLS[0].seed}
+        threads_said = ("those records did not keep their thread count (1 or 2)" if None in kept
+                        else f"those records ran at {' or '.join(map(str, sorted(kept)))} thread(s)")
+        out.append(f"This machine's 1-thread re-run gives the committed record's success on {reproduced} of "
+                   f"{len(same)} cells ({threads_said}); where it differs, the re-run is another draw of the "
+                   "numerics part below.")
     if c_num is not None:
         ratio = c_num / pooled if pooled else float("nan")
         out.append(f"Numerics: the 2-thread trainings differ from the 1-thread ones by a spread c = {f(c_num, 3)} "
                    f"beyond the binomial (pooled over the {sum(1 for c in cells if c['p_two_threads'] == c['p_two_threads'])} "
-                   f"cells), {f(ratio)} times the seed spread c = {f(pooled, 3)} of the records: a changed bit in "
-                   "training moves a policy about as far as a new seed does (training amplifies it), so a "
-                   "re-run on another CPU or thread count is one more draw of the seed part, not a separate "
-                   "bias, and only more seeds average it out.")
+                   f"cells, so known to within a factor of about two), {f(ratio)} times the seed spread c = {f(pooled, 3)} of the records. " + (
+                       "A changed bit in training moves a policy about as far as a new seed does (training "
+                       "amplifies it): a re-run on another CPU or thread count is one more draw of the seed part, "
+                       "not a separate bias, and only more seeds average it out." if 0.5 <= ratio <= 2 else
+                       "A changed bit in training moves a policy less than a new seed does: the numerics part is "
+                       "a small share of the seed part." if ratio < 0.5 else
+                       "A changed bit in training moves a policy further than a new seed of the records does: "
+                       "the thread count belongs in every comparison's settings (it is in the train key)."))
     out += ["", "## The seed spread", "",
             "A new seed moves a cell of success p by sd sqrt(c p (1 - p)) beyond its binomial part "
             "(`stats.training_spread`): the trained policy behaves as if drawn with 1 / c episodes' worth of "

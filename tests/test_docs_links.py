@@ -9,9 +9,6 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAGES = sorted([os.path.join(ROOT, "README.md"), os.path.join(ROOT, "notebooks", "README.md")]
                + glob.glob(os.path.join(ROOT, "docs", "*.md")))
-# The noise page (binomial, seed and machine parts of the suite's noise) is written on its own;
-# until it is in the tree, links to it are the only ones allowed to dangle.
-NOT_YET = {os.path.join(ROOT, "docs", "noise.md")}
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 
 
@@ -59,8 +56,6 @@ def test_every_relative_link_resolves(page):
     for target in found:
         file, _, anchor = target.partition("#")
         path = os.path.normpath(os.path.join(os.path.dirname(page), file)) if file else page
-        if path in NOT_YET and not os.path.exists(path):
-            continue
         assert os.path.exists(path), (os.path.relpath(page, ROOT), target)
         if anchor and path.endswith(".md"):
             assert anchor in anchors(path), (os.path.relpath(page, ROOT), target, sorted(anchors(path)))

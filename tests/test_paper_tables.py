@@ -561,15 +561,14 @@ def test_the_documentation_links_the_rendered_tables_instead_of_copying_them():
 # docs/paper_tables.md sums the claim lines up in words; each phrase there stands for the
 # claim line of tables.md that starts with the key, and must have that line's verdict.
 VERDICTS = {
-    "reproduces": ["4-of-16 above last-4 on the lagged tasks", "oracle at or above every other row",
-                   "every history row and the oracle above frame-only",
-                   "+ last 4 raw frames (reach 4)", "IntentVLA-mini (K = 16) (reach 16)",
-                   "IntentVLA-mini, K = 24 (reach 24)"],
-    "within noise, not resolved": ["frame-only and last-4 within noise", "IntentVLA-mini above 4-of-16",
-                                   "frame-only < MemoryVLA-style bank < IntentVLA-mini",
-                                   "frame-only ~ current-frame-only < fusion only < full", "K = 16 best on average",
-                                   "vggt_mini above the cnn encoder", "+ 4 raw frames of the last 16 (reach 16)"],
-    "does NOT reproduce": ["IntentVLA-mini, K = 8 (reach 8)"],
+    "reproduces": ["frame-only and last-4 within noise", "4-of-16 above last-4 on the lagged tasks",
+                   "oracle at or above every other row", "every history row and the oracle above frame-only",
+                   "+ last 4 raw frames (reach 4)"],
+    "within noise, not resolved": ["IntentVLA-mini above 4-of-16", "frame-only < MemoryVLA-style bank < IntentVLA-mini",
+                                   "frame-only ~ current-frame-only < fusion only < full",
+                                   "vggt_mini above the cnn encoder", "+ 4 raw frames of the last 16 (reach 16)",
+                                   "IntentVLA-mini (K = 16) (reach 16)", "IntentVLA-mini, K = 24 (reach 24)"],
+    "does NOT reproduce": ["K = 16 best on average", "IntentVLA-mini, K = 8 (reach 8)"],
 }
 
 
