@@ -333,10 +333,10 @@ def load_policy_for_task(folder: str, task_id: str | None, cue_lag: int | None,
     """The policy saved in ``folder``, checked against the task (``task_id``; None: its run's
     first) and the cue lag (0: the task's benchmark lag; None: the one it was trained at) it is
     to run, warnings printed to stderr: returns (policy, task id, cue lag)."""
-    import intentvla_mini as ivm
+    import intentvla_policy as ivp
     import toy_env
     settings = run_settings(folder)
-    policy = ivm.IntentVLAPolicy.from_pretrained(folder)
+    policy = ivp.IntentVLAPolicy.from_pretrained(folder)
     policy.eval()
     task_id = task_id or default_task(settings, policy, folder)
     if cue_lag == 0:

@@ -6,12 +6,16 @@ What lives here
     * ``run_episodes``: closed-loop episodes, stepped together, that record, at every decision inside an
       ambiguity window, ICC-L2 and both P_switch estimates (rollout and model).
     * ``evaluate``: success with a Wilson interval and those metrics over held-out seeds.
+    * The history ablations (``HISTORY_ABLATIONS``): the history a policy reads at evaluation,
+      kept, shuffled (``shuffle_history``) or blanked (``blank_history``); ``history_transform``
+      gives the one a rollout applies (``IntentVLAPolicy.new_rollout``).
     * The result figures and table of a run: ``plot_results``, ``plot_rollouts``, ``format_table``,
       and ``animate_rollouts`` (the README's GIF), which the command line draws from a run folder:
 
         python evaluation.py runs/default --task MoveBlockOutAndBack --out docs/rollouts.gif
 
-What does not live here: training (train_toy.py), the model (intentvla_mini.py), the tasks
+What does not live here: training (train_toy.py), the model (intentvla_mini.py) and its
+policy wrapper (intentvla_policy.py), the tasks
 (toy_env.py), the notebooks' analyses (notebooks/lesson_helpers.py).
 """
 from __future__ import annotations
@@ -25,6 +29,7 @@ import numpy as np
 import torch
 
 import intentvla_mini as ivm
+import intentvla_policy as ivp
 import toy_env
 from run_utils import ProgressBar, read_json
 
@@ -105,6 +110,30 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+# ----------------------------------------------------------------------------- history ablations
+HISTORY_ABLATIONS = ("none", "shuffle", "blank")  # keep / permute / blank the history a policy reads
+
+
+def shuffle_history(entries: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """The 'shuffle' ablation: the history entries (n, ...) in a random order (a fresh
+    permutation from torch's global RNG at every decision): what the order told is lost."""
+    return entries[torch.randperm(len(entries))]
+
+
+def blank_history(entries: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """The 'blank' ablation: every history entry replaced by the current frame's, as a window
+    holds at the episode start: what the past told is lost."""
+    return current[None].expand_as(entries)
+
+
+def history_transform(history_ablation: str):
+    """The transform a rollout applies to the history the model reads (``Rollout``) for one of
+    HISTORY_ABLATIONS; None for 'none'. Training batches are never affected."""
+    if history_ablation not in HISTORY_ABLATIONS:
+        raise ivm.bad_value("history_ablation", history_ablation, HISTORY_ABLATIONS)
+    return {"none": None, "shuffle": shuffle_history, "blank": blank_history}[history_ablation]
+
+
 # ----------------------------------------------------------------------------- closed loop
 def policy_obs(obs: dict, info: dict, instruction: str) -> dict:
     """The env observation plus what the policy API reads besides it: the task's instruction
@@ -114,8 +143,9 @@ def policy_obs(obs: dict, info: dict, instruction: str) -> dict:
 
 
 @torch.no_grad()
-def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], model_samples: int = 0,
-                 frames: bool = False, render_size: int = 96, on_done=None, cue_lag: int = 1) -> list[dict]:
+def run_episodes(policy: ivp.IntentVLAPolicy, task_id: str, seeds: list[int], model_samples: int = 0,
+                 frames: bool = False, render_size: int = 96, on_done=None, cue_lag: int = 1,
+                 history_ablation: str = "none") -> list[dict]:
     """Closed-loop episodes of ``seeds``, stepped together: at each step the episodes that
     replan share one forward pass (``IntentVLAPolicy.select_actions``), and so do the model
     samples. At every decision (a new chunk) it records the chunk and, inside ambiguity
@@ -133,7 +163,9 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     the xy-only ICC-L2 and M (``info["num_intents"]``), so P_switch can be grouped by M.
     The envs mark the windows for a learned policy (``closed_loop_windows``): on multi-goal
     and bimanual tasks the wait up to the policy's drift around the expert's pose
-    (``toy_env.WAIT_ALIAS_RADIUS``), on multi-goal tasks only after the cue."""
+    (``toy_env.WAIT_ALIAS_RADIUS``), on multi-goal tasks only after the cue. Each episode reads
+    its history damaged by ``history_ablation`` (``history_transform``)."""
+    transform = history_transform(history_ablation)
     if not seeds:
         return []
     spec = toy_env.TASKS[toy_env.resolve_task(task_id)]
@@ -144,7 +176,7 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
         env = toy_env.make_env(task_id, render_mode="rgb_array" if frames else None, render_size=render_size,
                                cue_lag=cue_lag, closed_loop_windows=True)
         obs, info = env.reset(seed=seed)
-        eps.append({"env": env, "obs": obs, "info": info, "rollout": policy.new_rollout(),
+        eps.append({"env": env, "obs": obs, "info": info, "rollout": policy.new_rollout(transform),
                     "prev": None,  # (chunk, samples, t) of the previous decision, if it was in a window
                     "icc": [], "icc_xy": [], "switches": [], "p_model": [], "m": [], "m_model": [],
                     "frames": []})
@@ -197,13 +229,14 @@ def run_episodes(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     return [{k: e[k] for k in keys} for e in eps]
 
 
-def run_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, model_samples: int = 0,
-                frames: bool = False, render_size: int = 96, cue_lag: int = 1) -> dict:
+def run_episode(policy: ivp.IntentVLAPolicy, task_id: str, seed: int, model_samples: int = 0,
+                frames: bool = False, render_size: int = 96, cue_lag: int = 1, history_ablation: str = "none") -> dict:
     """One closed-loop episode (``run_episodes`` of one seed)."""
-    return run_episodes(policy, task_id, [seed], model_samples, frames, render_size, cue_lag=cue_lag)[0]
+    return run_episodes(policy, task_id, [seed], model_samples, frames, render_size, cue_lag=cue_lag,
+                        history_ablation=history_ablation)[0]
 
 
-def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: int,
+def evaluate(policy: ivp.IntentVLAPolicy, task_id: str, seed: int, n_episodes: int,
              model_samples: int = 16, history_ablation: str = "none", cue_lag: int = 1) -> dict:
     """Closed-loop evaluation on ``n_episodes`` held-out seeds (``toy_env.episode_seeds(seed,
     n, "eval")``, disjoint from the demos'), run together (``run_episodes``) at ``cue_lag``,
@@ -214,7 +247,6 @@ def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: i
     (``p_switch_by_m``), and the mean ICC-L2 of decision pairs whose chunks switched intent
     against those that did not (``icc_l2_by_switch``): the link between the two metrics."""
     policy.eval()
-    policy.history_ablation = history_ablation
     t0 = time.time()
     seeds = toy_env.episode_seeds(seed, n_episodes, split="eval")
     bar = ProgressBar(max(1, len(seeds)), f"  eval {toy_env.TASKS[task_id].name}")
@@ -224,8 +256,8 @@ def evaluate(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, n_episodes: i
         done.append(episode["success"])
         bar.update(len(done), success=float(np.mean(done)))
 
-    eps = run_episodes(policy, task_id, seeds, model_samples, on_done=progress, cue_lag=cue_lag)
-    policy.history_ablation = "none"
+    eps = run_episodes(policy, task_id, seeds, model_samples, on_done=progress, cue_lag=cue_lag,
+                       history_ablation=history_ablation)
     wins = sum(e["success"] for e in eps)
     icc = np.array([x for e in eps for x in e["icc"]])
     icc_xy = np.array([x for e in eps for x in e["icc_xy"]])
@@ -308,7 +340,7 @@ def plot_results(records: list[dict], logs: dict[str, dict], out: str,
     return written
 
 
-def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
+def plot_rollouts(policies: dict[str, ivp.IntentVLAPolicy], task_id: str, seed: int, out: str,
                   model_samples: int = 0, history_ablation: str = "none", suffix: str = "",
                   every: int = 4, max_frames: int = 14, cue_lag: int = 1) -> str:
     """One episode of each policy from the same seed (run alone, so reproducible; ``evaluate``
@@ -320,9 +352,8 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
 
     rows = []
     for name, policy in policies.items():
-        policy.history_ablation = history_ablation
-        ep = run_episode(policy, task_id, seed, model_samples, frames=True, cue_lag=cue_lag)
-        policy.history_ablation = "none"
+        ep = run_episode(policy, task_id, seed, model_samples, frames=True, cue_lag=cue_lag,
+                         history_ablation=history_ablation)
         rows.append((name, ep))
     ncols = min(max_frames, max(len(range(0, len(ep["frames"]), every)) for _, ep in rows))
     fig, axes = plt.subplots(len(rows), ncols, figsize=(1.1 * ncols, 1.35 * len(rows)),
@@ -348,7 +379,7 @@ def plot_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: 
     return path
 
 
-def animate_rollouts(policies: dict[str, ivm.IntentVLAPolicy], task_id: str, seed: int, out: str,
+def animate_rollouts(policies: dict[str, ivp.IntentVLAPolicy], task_id: str, seed: int, out: str,
                      fps: int = 8, size: int = 112, cue_lag: int = 1) -> str:
     """The episodes of ``plot_rollouts`` (one per policy, same seed, same start, at ``cue_lag``)
     as one GIF, side by side and step by step; inside an ambiguity window a panel has a red

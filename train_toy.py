@@ -14,8 +14,9 @@ What lives here, top to bottom
       Ctrl-C, divergence and data-parallel plumbing live in ``train_plumbing.py``.
     * ``run`` and ``main``: demos, training, evaluation (``evaluation.py``), results.json, figures.
 
-What does not live here: the model (intentvla_mini.py), the tasks (toy_env.py), the metrics and
-closed-loop evaluation (evaluation.py), checkpoints, locks and the other plumbing
+What does not live here: the model (intentvla_mini.py) and its policy wrapper
+(intentvla_policy.py), the tasks (toy_env.py), the metrics, closed-loop evaluation and the
+history ablations (evaluation.py), checkpoints, locks and the other plumbing
 (train_plumbing.py, run_utils.py), the notebooks' helpers (notebooks/lesson_helpers.py).
 """
 from __future__ import annotations
@@ -43,6 +44,7 @@ import torch.nn.functional as F
 import evaluation
 import intentvla_backbones  # noqa: F401  (registers the full-size encoders by name)
 import intentvla_mini as ivm
+import intentvla_policy as ivp
 import toy_env
 import train_plumbing
 from run_utils import ProgressBar, RunLock, atomic_write, check_writable, code_hash, read_json, seed_everything, write_json
@@ -182,8 +184,8 @@ class TrainConfig:
         self.check_one_action_space([toy_env.TASKS[k] for k in self.task_ids()])
         for variant in self.variants():  # the model's own checks, per variant
             self.model_config(variant)
-        if self.history_ablation not in ivm.HISTORY_ABLATIONS:
-            raise ivm.bad_value("history_ablation", self.history_ablation, ", ".join(ivm.HISTORY_ABLATIONS))
+        if self.history_ablation not in evaluation.HISTORY_ABLATIONS:
+            raise ivm.bad_value("history_ablation", self.history_ablation, ", ".join(evaluation.HISTORY_ABLATIONS))
         for name in ("steps", "batch_size", "eval_every", "model_samples"):
             if getattr(self, name) < 1:
                 raise ivm.bad_value(name, getattr(self, name), "an integer >= 1")
@@ -267,11 +269,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 # ----------------------------------------------------------------------------- run identity
 @functools.cache
 def code_version() -> str:
-    """Short hash of the code that can change a result (tasks, model, training and its
+    """Short hash of the code that can change a result (tasks, model, policy, training and its
     data-parallel plumbing, evaluation; docstrings, comments, figures and command lines left
     out), stored in every results record: which code made a number, and whether a stored run
     is still this code's. Computed once per process (the files do not change under a run)."""
-    parts = ((toy_env, toy_env.PRESENTATION), (ivm, ()), (evaluation, evaluation.PRESENTATION),
+    parts = ((toy_env, toy_env.PRESENTATION), (ivm, ()), (ivp, ()), (evaluation, evaluation.PRESENTATION),
              (train_plumbing, ()), (sys.modules[__name__], ("build_parser", "config_from_args", "main")))
     return code_hash([m.__file__ for m, _ in parts], [name for _, skip in parts for name in skip])
 
@@ -351,7 +353,7 @@ class DemoBatches:
     object goes next, which the frame can ground), else its "intent".
     """
 
-    def __init__(self, policy: ivm.IntentVLAPolicy, tables: list, batch_size: int):
+    def __init__(self, policy: ivp.IntentVLAPolicy, tables: list, batch_size: int):
         cfg = self.config = policy.config
         enc = policy.model.history_encoder
         cache = enc is not None and cfg.freeze_history_encoder and ivm.is_per_frame(enc)
@@ -372,8 +374,8 @@ class DemoBatches:
                 raise ValueError(f"demos['instruction']={instruction!r} has words {unknown} outside the "
                                  f"vocabulary; accepted: words of config.instructions {list(cfg.instructions)}")
             cols["images"].append(images)
-            cols["proprio"].append(ivm.check_finite(d["proprio"], "demos['proprio']", (n, cfg.proprio_dim)))
-            cols["actions"].append(ivm.check_finite(d["actions"], "demos['actions']", (n, cfg.action_dim)))
+            cols["proprio"].append(ivp.check_finite(d["proprio"], "demos['proprio']", (n, cfg.proprio_dim)))
+            cols["actions"].append(ivp.check_finite(d["actions"], "demos['actions']", (n, cfg.action_dim)))
             oracle_ids = d["destination"] if _has(d, "destination") else d["intent"]
             cols["intent"].append(torch.as_tensor(np.asarray(oracle_ids), dtype=torch.long))
             cols["instruction_ids"].append(policy.tokenize([instruction]).expand(n, -1))
@@ -399,7 +401,7 @@ class DemoBatches:
             self.refresh_memory(policy)
         self.per_task = max(1, batch_size // len(tables))
 
-    def refresh_memory(self, policy: ivm.IntentVLAPolicy) -> None:
+    def refresh_memory(self, policy: ivp.IntentVLAPolicy) -> None:
         """(Re)build every row's memory bank (``ivm.build_memory_banks``). With g_phi's entries
         (memory_entries='history') they are fixed; with q_psi's own ('context') they follow
         q_psi as it trains, so ``train_policy`` rebuilds the banks every ``eval_every`` steps.
@@ -452,14 +454,14 @@ def make_optimizer(params, lr: float, weight_decay: float = 0.0) -> torch.optim.
 def _pretraining_inputs(frames, geometry, cfg: ivm.IntentVLAConfig, device) -> tuple[torch.Tensor, torch.Tensor]:
     """Both geometry pretrainings' inputs: frames as float (N,3,S,S) and the (N, G) geometry
     checked and standardised per column."""
-    frames = ivm.prepare_images(frames, cfg.image_size, "frames").to(device)
+    frames = ivp.prepare_images(frames, cfg.image_size, "frames").to(device)
     geo = torch.as_tensor(np.asarray(geometry), dtype=torch.float32, device=device)
     if geo.shape != (len(frames), cfg.geometry_dim) or not bool(torch.isfinite(geo).all()):
         raise ValueError(f"geometry: got shape {tuple(geo.shape)}; accepted: finite ({len(frames)}, {cfg.geometry_dim})")
     return frames, (geo - geo.mean(0)) / geo.std(0).clamp_min(1e-3)
 
 
-def pretrain_context_encoder(policy: ivm.IntentVLAPolicy, frames, geometry, steps: int = 600,
+def pretrain_context_encoder(policy: ivp.IntentVLAPolicy, frames, geometry, steps: int = 600,
                              batch: int = 64, lr: float = 2e-3, seed: int = 0) -> dict:
     """Teach q_psi where things are before the policy is trained (any variant).
 
@@ -522,7 +524,7 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
     Returns {"frame_loss": [...], "window_loss": [...], "seconds": wall time}.
     """
     enc = policy_or_encoder
-    if isinstance(enc, ivm.IntentVLAPolicy):
+    if isinstance(enc, ivp.IntentVLAPolicy):
         enc = enc.model.history_encoder
     if not isinstance(enc, ivm.HistoryEncoder):
         raise ValueError(f"pretrain_history_encoder: got {type(policy_or_encoder).__name__}; accepted: "
@@ -617,7 +619,7 @@ def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, flo
     if key not in _PRETRAINED_CONTEXT:
         with torch.random.fork_rng():
             torch.manual_seed(cfg.seed)
-            donor = ivm.IntentVLAPolicy(cfg.model_config("frame"))
+            donor = ivp.IntentVLAPolicy(cfg.model_config("frame"))
 
             def compute():
                 out = pretrain_context_encoder(donor, table["images"], table["geometry"],
@@ -634,7 +636,7 @@ def pretrained_context_encoder(cfg: TrainConfig, table: dict) -> tuple[dict, flo
     return _PRETRAINED_CONTEXT[key]
 
 
-def pretrain_encoders(policy: ivm.IntentVLAPolicy, variant: str, cfg: TrainConfig, table: dict, log: dict) -> None:
+def pretrain_encoders(policy: ivp.IntentVLAPolicy, variant: str, cfg: TrainConfig, table: dict, log: dict) -> None:
     """The geometry pretrainings a fresh policy starts from: the shared q_psi weights, and for
     a toy g_phi its own pretraining (full-size backbones come pretrained)."""
     if cfg.context_pretrain_steps and isinstance(policy.model.context_encoder, ivm.CurrentContextEncoder):
@@ -683,7 +685,7 @@ def lr_factor(progress: float, step: int, cfg: TrainConfig) -> float:
 
 
 @torch.no_grad()
-def held_out_loss(policy: ivm.IntentVLAPolicy, batch: dict, seed: int = 1234) -> float:
+def held_out_loss(policy: ivp.IntentVLAPolicy, batch: dict, seed: int = 1234) -> float:
     """Flow loss on the held-out rows with fixed noise and flow times (comparable over time)."""
     policy.eval()
     with torch.random.fork_rng():
@@ -694,7 +696,7 @@ def held_out_loss(policy: ivm.IntentVLAPolicy, batch: dict, seed: int = 1234) ->
 
 
 def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos],
-                 interrupt_at: int | None = None) -> tuple[ivm.IntentVLAPolicy, dict]:
+                 interrupt_at: int | None = None) -> tuple[ivp.IntentVLAPolicy, dict]:
     """Train one multi-task policy of ``variant`` on ``demos``; returns it and its log.
 
     Checkpoints are written every ``eval_every`` steps, at the end and on Ctrl-C; with
@@ -709,8 +711,8 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     rank, world = distributed()
     seed_everything(cfg.seed)
     table = concat_demos(demos)
-    policy = ivm.IntentVLAPolicy(cfg.model_config(variant))
-    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"]))
+    policy = ivp.IntentVLAPolicy(cfg.model_config(variant))
+    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"]))
     opt = make_optimizer(policy.parameters(), cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)  # the batches' random stream
     log = {"step": [], "loss": [], "held_out_loss": [], "gate": [], "lr": [],
@@ -836,7 +838,7 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
     policies, logs = {}, {}
     for variant in cfg.variants():
         if cfg.eval_only:
-            policies[variant] = ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, variant))
+            policies[variant] = ivp.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, variant))
             log_path = os.path.join(cfg.out, variant, "train_log.json")
             logs[variant] = read_json(log_path) if os.path.exists(log_path) else {"step": [], "train_seconds": float("nan")}
             if not isinstance(logs[variant], dict):
@@ -861,7 +863,7 @@ def _run_in_folder(cfg: TrainConfig, rank: int, world: int) -> list[dict]:
     return records
 
 
-def evaluation_records(cfg: TrainConfig, variant: str, policy: ivm.IntentVLAPolicy, log: dict) -> list[dict]:
+def evaluation_records(cfg: TrainConfig, variant: str, policy: ivp.IntentVLAPolicy, log: dict) -> list[dict]:
     """The closed-loop evaluation of one trained policy on each of the run's tasks, as results
     records (the metrics, the training's seconds, the seed, the code version and the config)."""
     print(f"[{variant}] closed-loop evaluation ({cfg.eval_episodes} episodes per task, "

@@ -74,7 +74,7 @@ from torch.utils import flop_counter
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import intentvla_mini as ivm  # noqa: E402
+import intentvla_policy as ivp  # noqa: E402
 import toy_env  # noqa: E402
 import train_toy  # noqa: E402
 from benchmarks import paper_tables  # noqa: E402
@@ -189,8 +189,8 @@ def build_row(row: str, demos: dict, seed: int):
     variant = paper_tables.ROWS[row].variant
     train_toy.seed_everything(seed)
     table = train_toy.concat_demos(demos)
-    policy = ivm.IntentVLAPolicy(cfg.model_config(variant))
-    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"]))
+    policy = ivp.IntentVLAPolicy(cfg.model_config(variant))
+    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"]))
     with contextlib.redirect_stdout(io.StringIO()):  # the pretrainings' own report lines
         train_toy.pretrain_encoders(policy, variant, cfg, table, {})
     data = train_toy.DemoBatches(policy, list(demos.values()), cfg.batch_size)
@@ -202,7 +202,7 @@ class Stepper:
     """A copy of the row's fresh policy with its own optimiser and batch stream, stepping as
     ``train_policy`` does under one ``Setting``."""
 
-    def __init__(self, policy: ivm.IntentVLAPolicy, data, cfg: train_toy.TrainConfig, setting: Setting, seed: int):
+    def __init__(self, policy: ivp.IntentVLAPolicy, data, cfg: train_toy.TrainConfig, setting: Setting, seed: int):
         self.policy, self.data, self.cfg, self.setting, self.seed = copy.deepcopy(policy), data, cfg, setting, seed
         if setting.channels_last:
             self.policy.to(memory_format=torch.channels_last)  # the conv weights (4-d parameters)

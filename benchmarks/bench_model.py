@@ -79,12 +79,13 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
     import numpy as np
     import torch
     import intentvla_mini as ivm
+    import intentvla_policy as ivp
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     spec = dict(spec)
     uncached = spec.pop("uncached", False)
-    policy = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(**spec)).eval()
+    policy = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(**spec)).eval()
     rng = np.random.default_rng(0)
     S = policy.config.image_size
     obs = [{"image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
@@ -94,7 +95,7 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
     for o in obs[:20]:  # fill the frame buffer; also the warm-up (5 of these plan a chunk)
         policy.select_action(o)
     if uncached:  # from here on g_phi looks unsplit: every chunk encodes the whole window
-        ivm.is_per_frame = lambda encoder: False
+        ivm.is_per_frame = ivp.is_per_frame = lambda encoder: False
     reset = _reset_peak_rss()
     base_rss = _status_kib("VmRSS") if reset else cold_rss
     times = []
@@ -150,9 +151,10 @@ def measure(argv=None) -> None:
           f"({'lower' if intent['peak_mib'] < raw16['peak_mib'] else 'NOT lower'})")
     sys.path.insert(0, ROOT)
     import intentvla_mini as ivm
+    import intentvla_policy as ivp
     print("\nParameters per variant (default config; frozen history encoder included):")
     for variant in ivm.VARIANTS:
-        c = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant)).parameter_counts()
+        c = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant)).parameter_counts()
         parts = ", ".join(f"{k} {v:,d}" for k, v in c.items() if k not in ("total", "trainable"))
         print(f"  {variant:12s} total {c['total']:9,d}  trainable {c['trainable']:9,d}   ({parts})")
     if args.json:

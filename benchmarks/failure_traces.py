@@ -40,7 +40,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import cli_checks  # noqa: E402
 import evaluation  # noqa: E402
-import intentvla_mini as ivm  # noqa: E402
+import intentvla_policy as ivp  # noqa: E402
 import toy_env  # noqa: E402
 
 FAILURE_MODES = ("set down off a place", "turned back holding", "wrong place", "never grasped",
@@ -49,7 +49,7 @@ REACH_TOL = 2 * toy_env.MAX_SPEED  # "came within reach of B": one or two steps 
 
 
 @torch.no_grad()
-def traced_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, cue_lag: int = 1) -> dict:
+def traced_episode(policy: ivp.IntentVLAPolicy, task_id: str, seed: int, cue_lag: int = 1) -> dict:
     """One closed-loop episode (seeded as ``evaluation.evaluate`` does) with its state per step."""
     env = toy_env.make_env(task_id, cue_lag=cue_lag)
     spec = toy_env.TASKS[task_id]

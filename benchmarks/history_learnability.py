@@ -27,6 +27,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import cli_checks  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
+import intentvla_policy as ivp  # noqa: E402
 import train_toy as tt  # noqa: E402
 import toy_env  # noqa: E402
 
@@ -51,8 +52,8 @@ def run(name: str, demos, train_eps, test_eps, args) -> dict:
     if variant == "intent":
         kw.update(history_encoder=parts[1], freeze_history_encoder=parts[2] == "frozen")
     torch.manual_seed(args.seed)
-    policy = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(**kw))
-    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(demos.proprio, demos.actions))
+    policy = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(**kw))
+    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(demos.proprio, demos.actions))
     t0 = time.time()
     note = ""
     if variant == "intent" and parts[2] == "frozen":

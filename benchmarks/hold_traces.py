@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import intentvla_mini as ivm  # noqa: E402
+import intentvla_policy as ivp  # noqa: E402
 import toy_env  # noqa: E402
 import cli_checks  # noqa: E402
 from benchmarks import failure_traces, paper_tables  # noqa: E402
@@ -103,7 +103,7 @@ def trace_job(job: paper_tables.Job, suite, stages: list, episodes: int) -> dict
     folder = paper_tables.trained_policy_dir(job, suite)
     if folder is None:
         return None
-    policy = ivm.IntentVLAPolicy.from_pretrained(folder)
+    policy = ivp.IntentVLAPolicy.from_pretrained(folder)
     policy.eval()
     task_id = toy_env.resolve_task(job.group)
     seeds = toy_env.episode_seeds(job.seed, episodes, split="eval")

@@ -51,6 +51,7 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import cli_checks  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
+import intentvla_policy as ivp  # noqa: E402
 import toy_env  # noqa: E402
 import train_toy  # noqa: E402
 from run_utils import write_json  # noqa: E402
@@ -95,7 +96,7 @@ def probe_accuracy(x: np.ndarray, y: np.ndarray, train: np.ndarray, weight_decay
         return float(((x[test] @ w + b).argmax(1) == y[test]).float().mean())
 
 
-def probe_task(policy: ivm.IntentVLAPolicy, demos) -> dict:
+def probe_task(policy: ivp.IntentVLAPolicy, demos) -> dict:
     """The probes' held-out accuracies and the chunk shares on one task's demos, with chance,
     counts and the fusion gate."""
     cfg, enc = policy.config, policy.model.history_encoder
@@ -131,7 +132,7 @@ def swap_partners(y: np.ndarray) -> np.ndarray:
     return np.array([np.flatnonzero(y != y[i])[i % int((y != y[i]).sum())] for i in range(len(y))])
 
 
-def policy_reads(policy: ivm.IntentVLAPolicy, demos, rows: np.ndarray, y: np.ndarray, train) -> dict:
+def policy_reads(policy: ivp.IntentVLAPolicy, demos, rows: np.ndarray, y: np.ndarray, train) -> dict:
     """Where the intent goes after U_t: probes of e_t and of the fusion's addition, and whether
     the sampled chunks move toward the intent, with the decision's own window and with the
     window of a decision with another intent swapped in (see the module docstring)."""
@@ -184,7 +185,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     settings = cli_checks.run_settings(policy_dir)
     cfg = train_toy.TrainConfig(**{k: v for k, v in settings.items() if k != "model"})
-    policy = ivm.IntentVLAPolicy.from_pretrained(policy_dir)
+    policy = ivp.IntentVLAPolicy.from_pretrained(policy_dir)
     policy.model.eval()
     # Fresh expert episodes, as the run's demos were made but from another seed: the policy and
     # its g_phi never saw them, so the probes measure the trained code, not its memory of them.

@@ -27,6 +27,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import evaluation  # noqa: E402
 import intentvla_mini as ivm  # noqa: E402
+import intentvla_policy as ivp  # noqa: E402
 import toy_env  # noqa: E402
 import train_plumbing  # noqa: E402
 import train_toy as tt  # noqa: E402
@@ -169,7 +170,7 @@ def stored_run_mismatch(cfg: TrainConfig) -> str:
             return f"{path}: the {r['policy']} policy was made with another model config"
     for v in cfg.variants():
         folder = os.path.join(cfg.out, v)
-        missing = [n for n in (ivm.CONFIG_FILE, ivm.NORM_FILE, ivm.WEIGHTS_FILE)
+        missing = [n for n in (ivp.CONFIG_FILE, ivp.NORM_FILE, ivp.WEIGHTS_FILE)
                    if not os.path.isfile(os.path.join(folder, n))]
         if missing:
             return f"{folder}: {', '.join(missing)} missing"
@@ -191,7 +192,7 @@ def load_or_train(cfg: TrainConfig) -> TrainedRun:
     else:
         print(f"loaded the finished run in {cfg.out} (same settings; delete it to retrain)")
     records = [_null_to_nan(r) for r in _results(os.path.join(cfg.out, tt.RESULTS_FILE))]
-    policies = {v: ivm.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, v)).eval()
+    policies = {v: ivp.IntentVLAPolicy.from_pretrained(os.path.join(cfg.out, v)).eval()
                 for v in cfg.variants()}
     return TrainedRun(cfg, policies, records, trained)
 
@@ -203,13 +204,13 @@ def pretrained_encoders(cfg: TrainConfig, demos: dict) -> dict:
     geometry-pretrained context encoder of ``pretrained_context_encoder``, "history": an intent
     policy whose g_phi went through ``train_toy.pretrain_history_encoder`` with cfg's step counts}."""
     table = tt.concat_demos(demos)
-    stats = ivm.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"])
+    stats = ivp.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"])
     weights = tt.pretrained_context_encoder(cfg, table)[0]
     seed_everything(cfg.seed)
-    frame = ivm.IntentVLAPolicy(cfg.model_config("frame"))
+    frame = ivp.IntentVLAPolicy(cfg.model_config("frame"))
     frame.set_normalization(stats)
     frame.model.context_encoder.load_state_dict(weights)
-    intent = ivm.IntentVLAPolicy(cfg.model_config("intent"))
+    intent = ivp.IntentVLAPolicy(cfg.model_config("intent"))
     intent.set_normalization(stats)
     out = tt.pretrain_history_encoder(intent, table["images"], table["geometry"], table["episode"],
                                        table["step"], seed=cfg.seed,
@@ -432,7 +433,7 @@ def _expert_replay(task_id: str, seed: int, policies: dict, options: dict | None
 
 
 @torch.no_grad()
-def fusion_attention(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, steps: list[int],
+def fusion_attention(policy: ivp.IntentVLAPolicy, task_id: str, seed: int, steps: list[int],
                      n_samples: int = 16, options: dict | None = None) -> list[dict]:
     """What the gated cross-attention looks at, at chosen steps of one expert episode (teacher
     forced, see ``_expert_replay``).
@@ -706,7 +707,7 @@ def plot_intent_probabilities(result: dict, names: dict, title: str = ""):
 
 
 @torch.no_grad()
-def icc_values(policy: ivm.IntentVLAPolicy, task_id: str, seeds: list[int]) -> dict:
+def icc_values(policy: ivp.IntentVLAPolicy, task_id: str, seeds: list[int]) -> dict:
     """Closed-loop episodes of ``policy`` on ``seeds`` (seeded exactly as ``evaluate`` seeds
     them, so on the evaluation seeds they are the evaluation's episodes): every in-window
     ICC-L2 value of consecutive decisions, and the successes. {"icc": (pairs,), "success": (n,)}"""
@@ -818,7 +819,7 @@ def plot_averaged_chunk(avg: dict, result: dict, title: str = ""):
 
 
 @torch.no_grad()
-def run_ensembled_episode(policy: ivm.IntentVLAPolicy, task_id: str, seed: int, m: float = 0.01) -> dict:
+def run_ensembled_episode(policy: ivp.IntentVLAPolicy, task_id: str, seed: int, m: float = 0.01) -> dict:
     """One closed-loop episode with ACT-style temporal ensembling: a new chunk at every step,
     and the executed action for step t is the weighted mean of every stored chunk's prediction
     for t, weights exp(-m * i) with i = 0 for the oldest (ACT's rule; the gripper command is
@@ -879,7 +880,7 @@ def ensembling_experiment(policies: dict, task_id: str, seeds: list[int], m: flo
 
 
 @contextlib.contextmanager
-def capture_fusion_attention(policy: ivm.IntentVLAPolicy):
+def capture_fusion_attention(policy: ivp.IntentVLAPolicy):
     """Record what the gated cross-attention of Eq. 6 looks at.
 
         F'_t = F_t + sigma(alpha) MHA(Q = LN(F_t), K = U~_t, V = U~_t)
@@ -922,7 +923,7 @@ def capture_fusion_attention(policy: ivm.IntentVLAPolicy):
 
 
 @torch.no_grad()
-def context_embeddings(policy: ivm.IntentVLAPolicy, images, proprio=None, batch_size: int = 256) -> Tensor:
+def context_embeddings(policy: ivp.IntentVLAPolicy, images, proprio=None, batch_size: int = 256) -> Tensor:
     """One vector per frame from q_psi: the mean of the frame's image and keypoint tokens of
     F_t (the readout ``train_toy.pretrain_context_encoder`` trains), (N, d).
 
@@ -935,7 +936,7 @@ def context_embeddings(policy: ivm.IntentVLAPolicy, images, proprio=None, batch_
     frames = policy.prepare_images(images, "images")
     n, cfg = len(frames), policy.config
     p = torch.zeros(n, cfg.proprio_dim, device=policy.device) if proprio is None else \
-        policy.normalize_proprio(ivm.check_finite(proprio, "proprio", (n, cfg.proprio_dim)).to(policy.device))
+        policy.normalize_proprio(ivp.check_finite(proprio, "proprio", (n, cfg.proprio_dim)).to(policy.device))
     out = []
     for i in range(0, n, batch_size):
         rows = slice(i, i + batch_size)
@@ -946,7 +947,7 @@ def context_embeddings(policy: ivm.IntentVLAPolicy, images, proprio=None, batch_
 
 
 @torch.no_grad()
-def history_embeddings(policy: ivm.IntentVLAPolicy, images, episode, step, rows=None,
+def history_embeddings(policy: ivp.IntentVLAPolicy, images, episode, step, rows=None,
                        batch_size: int = 256) -> Tensor:
     """One vector per dataset row from g_phi: Pool(U_t) = the mean of the 5K history tokens of
     the row's window h_t^K (the quantity e_t = W_e Pool(U_t) projects), (len(rows), d_h).

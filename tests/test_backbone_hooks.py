@@ -15,6 +15,7 @@ import torch.nn as nn
 
 import intentvla_backbones as ivb
 import intentvla_mini as ivm
+import intentvla_policy as ivp
 import train_toy as tt
 
 torch.set_num_threads(2)
@@ -46,7 +47,7 @@ def make_demos(n_episodes=2, T=6, size=16, seed=0):
 
 def one_training_step(policy, demos):
     """Normalise, batch all rows, one AdamW step. Returns the parameters before the step."""
-    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
+    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
     data = tt.DemoBatches(policy, [demos], 4)
     before = {k: v.detach().clone() for k, v in policy.named_parameters()}
     opt = tt.make_optimizer(policy.parameters(), 1e-2)
@@ -84,7 +85,7 @@ def test_registering_a_taken_name_is_refused_and_bad_kwargs_are_named():
     with pytest.raises(ValueError, match=r"'toy' is already registered .*replace=True"):
         ivm.register_context_encoder("toy", lambda cfg, n: None)
     with pytest.raises(ValueError, match=r"history_encoder_kwargs=\{'depth': 3\}; accepted: \{\} for the toy"):
-        ivm.IntentVLAPolicy(tiny(history_encoder_kwargs={"depth": 3}))
+        ivp.IntentVLAPolicy(tiny(history_encoder_kwargs={"depth": 3}))
     with pytest.raises(ValueError, match=r"context_encoder_kwargs=.*accepted: a JSON object"):
         tiny(context_encoder_kwargs={"f": object()})
     with pytest.raises(SystemExit):  # the flag: argparse names it and exits with status 2
@@ -135,8 +136,8 @@ def test_a_context_encoder_of_the_wrong_width_fails_at_construction(plug):
     plug(ivm.CONTEXT_ENCODER_REGISTRY, "too_narrow", lambda cfg, n, **kw: WrongContext(cfg, n, **kw))
     with pytest.raises(ValueError, match=r"context encoder 'too_narrow': F_t has shape \(1, 256, 24\); "
                                          r"expected \(1, N, d_model = 32\)"):
-        ivm.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 24}))
-    ivm.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 32}))
+        ivp.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 24}))
+    ivp.IntentVLAPolicy(tiny("frame", context_encoder="too_narrow", context_encoder_kwargs={"width": 32}))
 
 
 @pytest.mark.parametrize("kwargs, pattern", [
@@ -146,16 +147,16 @@ def test_a_context_encoder_of_the_wrong_width_fails_at_construction(plug):
 def test_a_history_encoder_of_the_wrong_size_fails_at_construction(plug, kwargs, pattern):
     plug(ivm.HISTORY_ENCODER_REGISTRY, "wrong", lambda cfg, **kw: WrongHistory(cfg, **kw))
     with pytest.raises(ValueError, match=r"history encoder 'wrong': " + pattern):
-        ivm.IntentVLAPolicy(tiny(history_encoder="wrong", history_encoder_kwargs=kwargs))
+        ivp.IntentVLAPolicy(tiny(history_encoder="wrong", history_encoder_kwargs=kwargs))
     with pytest.raises(ValueError, match=r"history_encoder='wrong'; accepted: one with per-frame tokens"):
-        ivm.IntentVLAPolicy(tiny("memory", memory_entries="history", history_encoder="wrong", history_encoder_kwargs={"tokens_per_frame": 5}))
+        ivp.IntentVLAPolicy(tiny("memory", memory_entries="history", history_encoder="wrong", history_encoder_kwargs={"tokens_per_frame": 5}))
 
 
 def test_a_whole_window_encoder_trains_on_window_frames(plug):
     """A g_phi without the per-frame split (like vggt): no cache, batches carry the frames."""
     plug(ivm.HISTORY_ENCODER_REGISTRY, "window", lambda cfg, **kw: WrongHistory(cfg, tokens_per_frame=5))
     torch.manual_seed(0)
-    policy = ivm.IntentVLAPolicy(tiny(history_encoder="window"))
+    policy = ivp.IntentVLAPolicy(tiny(history_encoder="window"))
     before, data = one_training_step(policy, make_demos())
     assert data.frame_tokens is None and "history_images" in data.batch(torch.arange(2))
     assert not changed(policy, before, "history_encoder.") and changed(policy, before, "fusion.")
@@ -166,7 +167,7 @@ def test_a_whole_window_encoder_trains_on_window_frames(plug):
 
 # ----------------------------------------------------------------------------- freeze, precision, device
 def test_freeze_flags_and_frozen_encoders_stay_in_eval_mode():
-    policy = ivm.IntentVLAPolicy(tiny(freeze_context_encoder=True))
+    policy = ivp.IntentVLAPolicy(tiny(freeze_context_encoder=True))
     assert not any(p.requires_grad for p in policy.model.context_encoder.parameters())
     assert not any(p.requires_grad for p in policy.model.history_encoder.parameters())
     assert all(p.requires_grad for p in policy.model.action_head.parameters())
@@ -179,7 +180,7 @@ def test_freeze_flags_and_frozen_encoders_stay_in_eval_mode():
 
 def test_bf16_autocast_trains_and_samples_in_float32():
     torch.manual_seed(0)
-    policy = ivm.IntentVLAPolicy(tiny(autocast_dtype="bf16"))
+    policy = ivp.IntentVLAPolicy(tiny(autocast_dtype="bf16"))
     before, data = one_training_step(policy, make_demos())
     assert changed(policy, before, "fusion.")
     assert all(p.dtype == torch.float32 for p in policy.parameters())
@@ -194,7 +195,7 @@ def test_device_and_precision_are_checked():
         tiny(device="gpu0")
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match=r"device='cuda'; accepted: cpu"):
-            ivm.IntentVLAPolicy(tiny(device="cuda"))
+            ivp.IntentVLAPolicy(tiny(device="cuda"))
 
 
 # ----------------------------------------------------------------------------- VGGT
@@ -225,7 +226,7 @@ def extra(module):
 def test_a_missing_extra_is_named():
     with pytest.raises(ImportError, match=r"'qwen3_vl' backbone needs the package 'transformers', from the "
                                           r"optional extra: pip install -r requirements-backbones.txt"):
-        ivm.IntentVLAPolicy(tiny("frame", context_encoder="qwen3_vl", context_encoder_kwargs={"config": {}}))
+        ivp.IntentVLAPolicy(tiny("frame", context_encoder="qwen3_vl", context_encoder_kwargs={"config": {}}))
 
 
 def tiny_qwen3_vl_config(d=32):
@@ -270,7 +271,7 @@ def test_qwen3_vl_patches_match_the_transformers_image_processor():
 def test_qwen3_vl_context_encoder_trains_the_whole_policy(word_tokenizer):
     torch.manual_seed(0)
     kwargs = {"config": tiny_qwen3_vl_config(), "tokenizer": word_tokenizer}
-    policy = ivm.IntentVLAPolicy(tiny(context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
+    policy = ivp.IntentVLAPolicy(tiny(context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
     assert policy.tokenize([INSTR]).tolist()[0][:2] == [7, 8]  # "push the" in the word tokenizer's vocab
     before, data = one_training_step(policy, make_demos())
     assert changed(policy, before, "context_encoder.vlm.language_model.")  # q_psi trains (as the paper)
@@ -280,13 +281,13 @@ def test_qwen3_vl_context_encoder_trains_the_whole_policy(word_tokenizer):
     policy.reset()
     assert policy.select_action({"image": make_demos()["images"][0], "proprio": np.zeros(3)}).shape == (3,)
     # the raw-history baseline feeds its past frames as more images; a frozen VLM must match d_model
-    raw = ivm.IntentVLAPolicy(tiny("raw_last", context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
-    raw.set_normalization(ivm.IntentVLAPolicy.compute_normalization(make_demos()["proprio"], make_demos()["actions"]))
+    raw = ivp.IntentVLAPolicy(tiny("raw_last", context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
+    raw.set_normalization(ivp.IntentVLAPolicy.compute_normalization(make_demos()["proprio"], make_demos()["actions"]))
     assert torch.isfinite(raw.compute_loss(tt.DemoBatches(raw, [make_demos()], 4).batch(torch.arange(3))))
     with pytest.raises(ValueError, match=r"hidden size 32 != d_model 64 with freeze_context_encoder=True"):
-        ivm.IntentVLAPolicy(tiny("frame", d_model=64, freeze_context_encoder=True, context_encoder="qwen3_vl",
+        ivp.IntentVLAPolicy(tiny("frame", d_model=64, freeze_context_encoder=True, context_encoder="qwen3_vl",
                                context_encoder_kwargs=kwargs))
-    projected = ivm.IntentVLAPolicy(tiny("frame", d_model=64, context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
+    projected = ivp.IntentVLAPolicy(tiny("frame", d_model=64, context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
     assert isinstance(projected.model.context_encoder.proj, nn.Linear)
 
 
@@ -296,11 +297,11 @@ def test_timm_vit_with_registers_is_a_frozen_history_encoder():
     vit = {"model_name": "vit_small_patch14_reg4_dinov2", "image_size": 16,
            "model_kwargs": {"patch_size": 8, "embed_dim": 32, "depth": 1, "num_heads": 2}}
     with pytest.raises(ValueError, match=r"gives tokens of width 32; config.history_dim = 64; accepted: history_dim = 32"):
-        ivm.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit, history_dim=64))
+        ivp.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit, history_dim=64))
     with pytest.raises(ValueError, match=r"has class token True and 0 register tokens"):
-        ivm.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs={
+        ivp.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs={
             **vit, "model_name": "vit_tiny_patch16_224"}))
-    policy = ivm.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit))
+    policy = ivp.IntentVLAPolicy(tiny(history_encoder="timm_vit_reg", history_encoder_kwargs=vit))
     demos = make_demos()
     tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"], demos["step"],
                                frame_steps=1, window_steps=1, frame_batch=4, window_batch=4)

@@ -13,7 +13,7 @@ import pytest
 
 import cli_checks
 import evaluation
-import intentvla_mini as ivm
+import intentvla_policy as ivp
 import run_utils
 import toy_env
 import train_toy as tt
@@ -34,7 +34,7 @@ def saved_run(tmp_path, tasks="MoveBlockToOtherGrid", cue_lag=1, policies=("fram
                          out=str(tmp_path / "run"))
     cfg.model = dataclasses.replace(cfg.model, **SMALL)
     for variant in policies:
-        ivm.IntentVLAPolicy(cfg.model_config(variant)).save_pretrained(os.path.join(cfg.out, variant))
+        ivp.IntentVLAPolicy(cfg.model_config(variant)).save_pretrained(os.path.join(cfg.out, variant))
     tt.write_run_record(cfg, finished=finished)
     return cfg
 

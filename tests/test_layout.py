@@ -1,5 +1,6 @@
 """The layout holds: every project module imports on its own, the imports between project
-modules form no cycle, and the model file does not know the optional adapters."""
+modules form no cycle, the model file imports nothing of the project, and neither it nor the
+policy file knows the optional adapters."""
 import ast
 import os
 import subprocess
@@ -9,6 +10,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODULES = {"run_utils": "run_utils.py", "toy_env": "toy_env.py", "intentvla_mini": "intentvla_mini.py",
+           "intentvla_policy": "intentvla_policy.py",
            "intentvla_backbones": "intentvla_backbones.py", "evaluation": "evaluation.py",
            "train_plumbing": "train_plumbing.py", "train_toy": "train_toy.py", "lesson_helpers": "notebooks/lesson_helpers.py"}
 
@@ -29,7 +31,8 @@ def project_imports(name: str) -> set[str]:
 def test_project_imports_form_no_cycle():
     graph = {name: project_imports(name) for name in MODULES}
     assert graph["run_utils"] == set()
-    assert graph["intentvla_mini"] == {"run_utils"}
+    assert graph["intentvla_mini"] == set()
+    assert graph["intentvla_policy"] == {"intentvla_mini", "run_utils"}
     assert "lesson_helpers" not in set().union(*(graph[m] for m in MODULES if m != "lesson_helpers"))
     state: dict[str, str] = {}
 
@@ -47,8 +50,9 @@ def test_project_imports_form_no_cycle():
         visit(name, [])
 
 
-def test_the_model_file_never_names_the_adapters():
-    with open(os.path.join(ROOT, "intentvla_mini.py")) as f:
+@pytest.mark.parametrize("path", ["intentvla_mini.py", "intentvla_policy.py"])
+def test_the_model_and_policy_files_never_name_the_adapters(path):
+    with open(os.path.join(ROOT, path)) as f:
         assert "intentvla_backbones" not in f.read()
 
 

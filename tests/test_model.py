@@ -1,5 +1,6 @@
-"""Tests of intentvla_mini.py: shapes, input checks, the paper's equations, the history
-pathway, checkpoints and the train/inference agreement of the history window.
+"""Tests of intentvla_mini.py and intentvla_policy.py: shapes, input checks, the paper's
+equations, the history pathway, checkpoints and the train/inference agreement of the history
+window.
 
 Synthetic data only (a bright square moving on a dark 16 px frame), tiny configs, fixed seeds:
 the whole file runs in well under two minutes on two CPU cores.
@@ -11,7 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+import evaluation
 import intentvla_mini as ivm
+import intentvla_policy as ivp
 import train_toy as tt
 
 torch.set_num_threads(2)
@@ -64,9 +67,9 @@ def obs_of(demos, i):
 
 def build(variant, demos=None, **kw):
     torch.manual_seed(0)
-    policy = ivm.IntentVLAPolicy(tiny(variant, **kw))
+    policy = ivp.IntentVLAPolicy(tiny(variant, **kw))
     demos = make_demos() if demos is None else demos
-    policy.set_normalization(ivm.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
+    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
     if policy.model.history_encoder is not None:  # the default route: pretrained, then frozen
         tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"],
                                    demos["step"], frame_steps=2, window_steps=2, frame_batch=4, window_batch=4)
@@ -100,7 +103,7 @@ def test_config_json_round_trip_and_unknown_fields():
 
 def test_defaults_are_cpu_sized():
     for variant in ivm.VARIANTS:
-        p = ivm.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant))
+        p = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant))
         total = p.parameter_counts()["total"]
         assert 1e5 <= total <= 2e6, (variant, total)
         assert (p.config.chunk_size, p.config.n_action_steps, p.config.num_inference_steps) == (8, 4, 4)
@@ -344,7 +347,7 @@ def test_only_camera_and_register_tokens_leave_the_history_encoder(kind):
 def test_pretraining_learns_geometry_then_freezes(kind):
     demos = make_demos(n_episodes=4)
     torch.manual_seed(0)
-    policy = ivm.IntentVLAPolicy(tiny("intent", history_encoder=kind))
+    policy = ivp.IntentVLAPolicy(tiny("intent", history_encoder=kind))
     enc = policy.model.history_encoder
     assert not any(p.requires_grad for p in enc.parameters())
     out = tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"],
@@ -360,7 +363,7 @@ def test_pretraining_learns_geometry_then_freezes(kind):
     assert np.mean(out["window_loss"][-20:]) < 0.5 * np.mean(out["window_loss"][:5])
     assert not any(p.requires_grad for p in enc.parameters())
     assert enc.pretrain_steps.item() == 250
-    joint = ivm.IntentVLAPolicy(tiny("intent", freeze_history_encoder=False))
+    joint = ivp.IntentVLAPolicy(tiny("intent", freeze_history_encoder=False))
     assert all(p.requires_grad for p in joint.model.history_encoder.parameters())
     with pytest.raises(ValueError, match="history_images"):  # cached tokens would skip its gradients
         joint.compute_loss({**tt.DemoBatches(joint, [demos], 4).batch(torch.arange(2)),
@@ -477,23 +480,20 @@ def test_queue_empty_and_last_chunk():
 def test_history_ablations_at_evaluation(variant):
     policy, _, demos = build(variant)
     with pytest.raises(ValueError, match=r"history_ablation='zero'; accepted: \('none', 'shuffle', 'blank'\)"):
-        policy.history_ablation = "zero"
+        evaluation.history_transform("zero")
     current = obs_of(demos, 6)
     out = {}
-    for mode in ivm.HISTORY_ABLATIONS:
-        policy.history_ablation = mode
-        policy.reset()
+    for mode in evaluation.HISTORY_ABLATIONS:
+        rollout = policy.new_rollout(evaluation.history_transform(mode))
         for t in range(6):
-            policy.select_action(obs_of(demos, t))
+            policy.select_actions([obs_of(demos, t)], [rollout])
         torch.manual_seed(2)
-        out[mode] = policy.sample_chunks(current, 3)
+        out[mode] = policy.sample_chunks_batch([current], [rollout], 3)[0]
     assert not np.allclose(out["none"], out["blank"])
     if variant != "memory":  # blank = a window that holds only o_t, as at the episode start
-        policy.history_ablation = "blank"
-        policy.reset()
+        rollout = policy.new_rollout(evaluation.history_transform("blank"))
         torch.manual_seed(2)
-        assert np.array_equal(policy.sample_chunks(current, 3), out["blank"])
-    policy.history_ablation = "none"
+        assert np.array_equal(policy.sample_chunks_batch([current], [rollout], 3)[0], out["blank"])
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -501,7 +501,7 @@ def test_save_load_round_trip_and_corrupt_files(tmp_path):
     policy, data, demos = build("intent")
     policy.save_pretrained(tmp_path / "ckpt")
     assert sorted(os.listdir(tmp_path / "ckpt")) == ["config.json", "model.pt", "normalization.json"]
-    loaded = ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+    loaded = ivp.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config == policy.config
     assert loaded.normalization_stats() == policy.normalization_stats()
     assert loaded.model.history_encoder.pretrain_steps.item() == 4
@@ -516,22 +516,22 @@ def test_save_load_round_trip_and_corrupt_files(tmp_path):
     raw = weights.read_bytes()
     weights.write_bytes(raw[: len(raw) // 2])
     with pytest.raises(ValueError, match=r"model\.pt: (damaged|not a readable weights file)"):
-        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+        ivp.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
     other, _, _ = build("intent", d_model=48)  # same keys, other shapes
     torch.save(other.state_dict(), weights)
     with pytest.raises(ValueError, match=r"model\.pt: weights do not match .*config\.json"):
-        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+        ivp.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
     (tmp_path / "ckpt" / "config.json").write_text('{"variant": "intent", "colour": 3}')
     with pytest.raises(ValueError, match=r"config\.json: not a valid config .*colour"):
-        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
+        ivp.IntentVLAPolicy.from_pretrained(tmp_path / "ckpt")
 
 
 def test_normalisation_round_trip():
     demos = make_demos()
-    stats = ivm.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"])
-    policy = ivm.IntentVLAPolicy(tiny("frame"))
+    stats = ivp.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"])
+    policy = ivp.IntentVLAPolicy(tiny("frame"))
     policy.set_normalization(stats)
     a = torch.as_tensor(demos["actions"])
     n = policy.normalize_actions(a)

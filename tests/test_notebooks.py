@@ -30,6 +30,7 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, NOTEBOOK_DIR)
 
 import intentvla_mini as ivm  # noqa: E402
+import intentvla_policy as ivp  # noqa: E402
 import toy_env  # noqa: E402
 import train_toy as tt  # noqa: E402
 import lesson_helpers as lh  # noqa: E402
@@ -114,7 +115,7 @@ def test_notebook_3_prints_the_mode_switch_table():
 # ----------------------------------------------------------------------------- the helpers
 def _tiny_policy(variant="intent"):
     torch.manual_seed(0)
-    return ivm.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, d_model=32, history_dim=32,
+    return ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, d_model=32, history_dim=32,
                                                    n_dit_layers=2, history_k=4)).eval()
 
 

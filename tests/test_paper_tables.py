@@ -21,6 +21,7 @@ import pytest
 import torch
 
 import intentvla_mini as ivm
+import intentvla_policy as ivp
 import run_utils
 import toy_env
 import train_toy as tt
@@ -182,7 +183,7 @@ def test_fusion_only_row_has_no_evidence_token():
     with torch.no_grad():
         n_full = full.model.encode_context(batch)[0].shape[1]
         n_fusion = fusion_only.model.encode_context(fusion_only.model_batch(data_f.batch(torch.arange(3))))[0].shape[1]
-        n_frame = ivm.IntentVLAPolicy(tiny("frame")).model.encode_context(batch)[0].shape[1]
+        n_frame = ivp.IntentVLAPolicy(tiny("frame")).model.encode_context(batch)[0].shape[1]
     assert n_fusion == n_frame == n_full - 1  # F'_t alone: the context of frame-only, fused
     assert dict(pt.ROWS["intent_no_token"].model) == {"use_intent_token": False}
 

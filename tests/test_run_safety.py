@@ -12,6 +12,7 @@ import pytest
 import torch
 
 import intentvla_mini as ivm
+import intentvla_policy as ivp
 import run_utils
 import toy_env
 import train_toy as tt
@@ -31,7 +32,7 @@ def tiny(tmp_path, **kw):
 
 def tiny_policy(variant="frame"):
     torch.manual_seed(0)
-    return ivm.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, d_model=32, history_dim=32, n_heads=2,
+    return ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, d_model=32, history_dim=32, n_heads=2,
                                                    n_context_layers=1, n_dit_layers=2, history_k=4))
 
 
@@ -123,7 +124,7 @@ def test_a_diverged_training_stops_at_once_naming_the_step(tmp_path, monkeypatch
     if os.path.exists(ckpt):  # the last checkpoint kept is a good one
         state = tt.load_checkpoint(ckpt)
         assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
-    assert not os.path.exists(os.path.join(cfg.out, "frame", ivm.WEIGHTS_FILE))
+    assert not os.path.exists(os.path.join(cfg.out, "frame", ivp.WEIGHTS_FILE))
 
 
 # ----------------------------------------------------------------------------- 4. unwritable folders
@@ -188,7 +189,7 @@ def test_non_finite_config_values_are_refused():
 def test_a_flipped_byte_or_nan_weights_are_refused(tmp_path):
     policy = tiny_policy()
     policy.save_pretrained(tmp_path / "p")
-    path = tmp_path / "p" / ivm.WEIGHTS_FILE
+    path = tmp_path / "p" / ivp.WEIGHTS_FILE
     good = path.read_bytes()
     with zipfile.ZipFile(path) as z:  # flip a byte inside the largest stored tensor
         info = max(z.infolist(), key=lambda i: i.file_size)
@@ -196,14 +197,14 @@ def test_a_flipped_byte_or_nan_weights_are_refused(tmp_path):
     name_len, extra_len = np.frombuffer(bytes(data[info.header_offset + 26: info.header_offset + 30]), "<u2")
     data[info.header_offset + 30 + int(name_len) + int(extra_len) + info.file_size // 2] ^= 0xFF
     path.write_bytes(bytes(data))
-    with pytest.raises(ValueError, match=f"{ivm.WEIGHTS_FILE}: damaged"):
-        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "p")
+    with pytest.raises(ValueError, match=f"{ivp.WEIGHTS_FILE}: damaged"):
+        ivp.IntentVLAPolicy.from_pretrained(tmp_path / "p")
     path.write_bytes(good)
     with torch.no_grad():
         next(policy.parameters()).fill_(float("nan"))
     policy.save_pretrained(tmp_path / "p")
     with pytest.raises(ValueError, match="NaN or inf"):
-        ivm.IntentVLAPolicy.from_pretrained(tmp_path / "p")
+        ivp.IntentVLAPolicy.from_pretrained(tmp_path / "p")
 
 
 def test_a_checkpoint_of_another_variant_or_an_impossible_step_is_refused(tmp_path, monkeypatch):
@@ -263,6 +264,6 @@ def test_written_files_follow_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert lock_mode == 0o644
-    for p in (tmp_path / "a.json", tmp_path / "p" / ivm.WEIGHTS_FILE, tmp_path / "p" / ivm.CONFIG_FILE):
+    for p in (tmp_path / "a.json", tmp_path / "p" / ivp.WEIGHTS_FILE, tmp_path / "p" / ivp.CONFIG_FILE):
         assert stat.S_IMODE(os.stat(p).st_mode) == 0o644, p
     assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}

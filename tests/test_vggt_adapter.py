@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 
 import intentvla_backbones as ivb
-import intentvla_mini as ivm
+import intentvla_policy as ivp
 
 torch.set_num_threads(2)
 
@@ -86,8 +86,8 @@ def fake_vggt(monkeypatch):
 def test_the_vggt_adapter_trains_the_policy_with_a_frozen_aggregator(fake_vggt):
     torch.manual_seed(0)
     with pytest.raises(ValueError, match=r"history encoder 'vggt': U_t has shape \(1, 20, 32\) .* = \(1, 20, 64\)"):
-        ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=64, history_encoder_kwargs={"image_size": 28}))
-    policy = ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_encoder_kwargs={"image_size": 28}))
+        ivp.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=64, history_encoder_kwargs={"image_size": 28}))
+    policy = ivp.IntentVLAPolicy(tiny(history_encoder="vggt", history_encoder_kwargs={"image_size": 28}))
     before, data = one_training_step(policy, make_demos())
     assert data.frame_tokens is None
     assert not changed(policy, before, "history_encoder.") and changed(policy, before, "history_projection.")
@@ -166,7 +166,7 @@ def test_a_missing_vggt_names_the_install_line(monkeypatch):
     with pytest.raises(ImportError, match=r"needs the vggt package: pip install einops==\S+ huggingface_hub==\S+ "
                                           r"safetensors==\S+ && pip install --no-deps git\+https://github.com/"
                                           r"facebookresearch/vggt \(vggt is not on PyPI"):
-        ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=32))
+        ivp.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=32))
 
 
 # ----------------------------------------------------------------------------- the real vggt code
@@ -208,7 +208,7 @@ def test_the_real_vggt_aggregator_loads_trains_and_samples_a_policy(tiny_vggt_fo
     monkeypatch.setattr(VGGT, "from_pretrained", spy)
     torch.manual_seed(0)
     kwargs = {"model_name_or_path": folder, "image_size": 28}
-    policy = ivm.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=64, history_encoder_kwargs=kwargs))
+    policy = ivp.IntentVLAPolicy(tiny(history_encoder="vggt", history_dim=64, history_encoder_kwargs=kwargs))
     aggregator = policy.model.history_encoder.aggregator
     assert isinstance(aggregator, Aggregator) and len(aggregator.frame_blocks) == 2
     heads_off = bool(ivb.vggt_aggregator_only_kwargs(VGGT))

@@ -30,6 +30,7 @@ import threading
 import time
 
 import intentvla_mini as ivm
+import intentvla_policy as ivp
 import train_toy
 from run_utils import FileLock, RunLock, read_json, write_json
 
@@ -209,7 +210,7 @@ def evaluate(job: spec.Job, suite: Suite, folder: str, keys: Keys, train_key: st
     """``job``'s records: its trained policy (in ``folder``) run at the job's r on each task."""
     variant = spec.ROWS[job.row].variant
     cfg = job_cfg(job, suite, folder)
-    policy = ivm.IntentVLAPolicy.from_pretrained(os.path.join(folder, variant))
+    policy = ivp.IntentVLAPolicy.from_pretrained(os.path.join(folder, variant))
     policy.config = dataclasses.replace(policy.config, n_action_steps=job.replan)
     log = read_json(os.path.join(folder, variant, "train_log.json"))
     stage = {"demos": demos_key(cfg), **log.get("stage_keys", {}), "train": train_key,
@@ -288,10 +289,10 @@ def efficiency_calls(fast: bool) -> int:
 
 
 def efficiency_key(fast: bool, keys: Keys) -> str:
-    """The efficiency table's key: the model and benchmark code, the calls timed, the versions."""
+    """The efficiency table's key: the model, policy and benchmark code, the calls timed, the versions."""
     from run_utils import code_hash
-    return key_of("efficiency", code_hash([ivm.__file__, os.path.join(ROOT, "benchmarks", "bench_model.py")]),
-              efficiency_calls(fast), keys.versions)
+    code = code_hash([ivm.__file__, ivp.__file__, os.path.join(ROOT, "benchmarks", "bench_model.py")])
+    return key_of("efficiency", code, efficiency_calls(fast), keys.versions)
 
 
 def run_efficiency(fast: bool) -> list[dict]:
