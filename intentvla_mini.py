@@ -32,7 +32,7 @@ What does not live here
     The LeRobot-style policy a user calls (input checks, normalisation, the rollout API,
     checkpoints): ``intentvla_policy.py``. Demos, batches, geometry pretraining, the training
     loop: ``train_toy.py``. Closed-loop evaluation, the metrics and the history ablations:
-    ``evaluation.py``. The tasks: ``toy_env.py``. Adapters over real
+    ``evaluation.py``. The tasks and their instructions: ``toy_env.py``. Adapters over real
     backbones: their own module, an optional extra that registers them in the encoder
     registries when it is imported (README, "Full-size backbones"). Why each default is what
     it is: ``docs/design_notes.md``. This file imports nothing of the project.
@@ -75,13 +75,7 @@ WINDOW_RULES = ("last", "uniform", "stride", "current")
 MEMORY_ENTRIES = ("context", "history")  # what a memory bank entry is: q_psi's tokens / frozen g_phi's
 N_SPECIAL = 5  # tokens kept per history frame: 1 camera + 4 registers (as IntentVLA keeps from VGGT)
 N_REGISTERS = N_SPECIAL - 1
-# The toy tasks' instructions (toy_env.TASKS); the first one is what select_action uses by default.
-TOY_INSTRUCTIONS = (
-    "move the block to the other pad and then bring it back",
-    "cook the item on the other pad and then bring it back",
-    "move the block to the other grid",
-    "move the block to the opposite grid",
-)
+INSTRUCTIONS_ACCEPTED = "a non-empty list of non-empty strings (the tasks' instructions)"
 
 
 def bad_value(name: str, value, accepted) -> ValueError:
@@ -106,8 +100,9 @@ class IntentVLAConfig:
     """d_a: width of one action [target_x, target_y, grip]."""
     geometry_dim: int = 13
     """G: width of the geometry target of the two pretrainings (agent, object, places, gripper)."""
-    instructions: tuple = TOY_INSTRUCTIONS
-    """Instructions the word-level tokenizer is built from; the first is select_action's default."""
+    instructions: tuple = ()
+    """The instructions of the tasks the policy serves (a run sets its tasks'): the word-level
+    tokenizer is built from them, and the first is select_action's default."""
     num_intents: int = 4
     """Number of intent ids the oracle variant can embed (the toys: destination place ids)."""
     # --- chunking
@@ -222,8 +217,8 @@ class IntentVLAConfig:
                 raise bad_value(name, getattr(self, name), "a JSON object (dict with str keys and JSON values)")
         if not isinstance(self.device, str) or not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
             raise bad_value("device", self.device, "a torch device string: cpu, cuda, cuda:N")
-        if not all(isinstance(s, str) and s.strip() for s in self.instructions) or not self.instructions:
-            raise bad_value("instructions", self.instructions, "a non-empty list of non-empty strings")
+        if not all(isinstance(s, str) and s.strip() for s in self.instructions):
+            raise bad_value("instructions", self.instructions, INSTRUCTIONS_ACCEPTED)
         self._check_across_fields()
 
     def _check_across_fields(self) -> None:
@@ -394,6 +389,8 @@ class WordTokenizer:
     PAD, UNK = 0, 1
 
     def __init__(self, instructions):
+        if not instructions:
+            raise bad_value("instructions", tuple(instructions), INSTRUCTIONS_ACCEPTED)
         words = sorted({w for s in instructions for w in self.split(s)})
         self.vocab = ["<pad>", "<unk>"] + words
         self.index = {w: i for i, w in enumerate(self.vocab)}

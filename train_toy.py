@@ -5,7 +5,8 @@
 
 What lives here, top to bottom
     * ``TrainConfig``: every setting of a run, with the model's ``IntentVLAConfig`` inside it
-      (one field each, its docstring is its ``--help``).
+      (one field each, its docstring is its ``--help``); ``toy_model_config``, the model
+      defaults with the toy's default vocabulary (``TOY_INSTRUCTIONS``, from toy_env.TASKS).
     * Data: ``load_demos`` (cached expert demos), ``DemoBatches`` (demo tables -> the batches
       ``IntentVLAPolicy.compute_loss`` takes: balanced over tasks, with cached history tokens).
     * The geometry pretrainings that stand in for the backbones' own: ``pretrain_context_encoder``
@@ -59,11 +60,19 @@ FIXED_MODEL_FIELDS = ("variant", "image_size", "proprio_dim", "action_dim", "geo
                       "instructions", "num_intents")
 
 
+# The toy's default vocabulary: the instructions of the back-and-forth and crossing-path tasks.
+# A run replaces it by its own tasks' (``TrainConfig.model_config``), but every run's settings
+# record it (run.json, the suite's keys), so it stays these tasks'.
+TOY_INSTRUCTIONS = tuple(s.instruction for s in toy_env.TASKS.values()
+                         if s.family in ("back_and_forth", "crossing_path"))
+
+
 def toy_model_config() -> ivm.IntentVLAConfig:
-    """The model defaults, with the largest intent count of the toy tasks (the oracle's intent
-    ids are place ids, and no task has more places than that). The instructions are set per
-    run from its tasks (``TrainConfig.model_config``)."""
-    return ivm.IntentVLAConfig(num_intents=max(s.num_intents for s in toy_env.TASKS.values()))
+    """The model defaults, with the toy's default vocabulary and the largest intent count of
+    the toy tasks (the oracle's intent ids are place ids, and no task has more places than
+    that). The instructions are set per run from its tasks (``TrainConfig.model_config``)."""
+    return ivm.IntentVLAConfig(instructions=TOY_INSTRUCTIONS,
+                               num_intents=max(s.num_intents for s in toy_env.TASKS.values()))
 
 
 # ----------------------------------------------------------------------------- config

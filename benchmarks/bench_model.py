@@ -80,12 +80,13 @@ def worker(spec: dict, calls: int, threads: int) -> dict:
     import torch
     import intentvla_mini as ivm
     import intentvla_policy as ivp
+    import train_toy
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     spec = dict(spec)
     uncached = spec.pop("uncached", False)
-    policy = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(**spec)).eval()
+    policy = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(instructions=train_toy.TOY_INSTRUCTIONS, **spec)).eval()
     rng = np.random.default_rng(0)
     S = policy.config.image_size
     obs = [{"image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
@@ -152,9 +153,10 @@ def measure(argv=None) -> None:
     sys.path.insert(0, ROOT)
     import intentvla_mini as ivm
     import intentvla_policy as ivp
+    import train_toy
     print("\nParameters per variant (default config; frozen history encoder included):")
     for variant in ivm.VARIANTS:
-        c = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant)).parameter_counts()
+        c = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, instructions=train_toy.TOY_INSTRUCTIONS)).parameter_counts()
         parts = ", ".join(f"{k} {v:,d}" for k, v in c.items() if k not in ("total", "trainable"))
         print(f"  {variant:12s} total {c['total']:9,d}  trainable {c['trainable']:9,d}   ({parts})")
     if args.json:

@@ -5,6 +5,7 @@ window.
 Synthetic data only (a bright square moving on a dark 16 px frame), tiny configs, fixed seeds:
 the whole file runs in well under two minutes on two CPU cores.
 """
+import dataclasses
 import math
 import os
 
@@ -15,6 +16,7 @@ import torch
 import evaluation
 import intentvla_mini as ivm
 import intentvla_policy as ivp
+import toy_env
 import train_toy as tt
 
 torch.set_num_threads(2)
@@ -103,11 +105,21 @@ def test_config_json_round_trip_and_unknown_fields():
 
 def test_defaults_are_cpu_sized():
     for variant in ivm.VARIANTS:
-        p = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant))
+        p = ivp.IntentVLAPolicy(dataclasses.replace(tt.toy_model_config(), variant=variant))
         total = p.parameter_counts()["total"]
         assert 1e5 <= total <= 2e6, (variant, total)
         assert (p.config.chunk_size, p.config.n_action_steps, p.config.num_inference_steps) == (8, 4, 4)
     assert ivm.IntentVLAConfig().history_k == 16
+
+
+def test_instructions_come_from_the_tasks():
+    assert ivm.IntentVLAConfig().instructions == ()  # the model names no task
+    with pytest.raises(ValueError, match=r"instructions=\(\); accepted: a non-empty list of non-empty strings"):
+        ivp.IntentVLAPolicy(ivm.IntentVLAConfig())
+    # the toy's default vocabulary, recorded in every run's settings: the first two families' tasks
+    assert tt.TOY_INSTRUCTIONS == tuple(s.instruction for s in toy_env.TASKS.values()
+                                        if s.family in ("back_and_forth", "crossing_path"))
+    assert len(tt.TOY_INSTRUCTIONS) == 4 and tt.toy_model_config().instructions == tt.TOY_INSTRUCTIONS
 
 
 # ----------------------------------------------------------------------------- windows

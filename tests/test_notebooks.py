@@ -115,8 +115,8 @@ def test_notebook_3_prints_the_mode_switch_table():
 # ----------------------------------------------------------------------------- the helpers
 def _tiny_policy(variant="intent"):
     torch.manual_seed(0)
-    return ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, d_model=32, history_dim=32,
-                                                   n_dit_layers=2, history_k=4)).eval()
+    return ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, d_model=32, history_dim=32, n_dit_layers=2,
+                                                   history_k=4, instructions=tt.TOY_INSTRUCTIONS)).eval()
 
 
 def test_capture_fusion_attention_returns_weights_and_leaves_the_output_unchanged():

@@ -33,7 +33,8 @@ def tiny(tmp_path, **kw):
 def tiny_policy(variant="frame"):
     torch.manual_seed(0)
     return ivp.IntentVLAPolicy(ivm.IntentVLAConfig(variant=variant, d_model=32, history_dim=32, n_heads=2,
-                                                   n_context_layers=1, n_dit_layers=2, history_k=4))
+                                                   n_context_layers=1, n_dit_layers=2, history_k=4,
+                                                   instructions=tt.TOY_INSTRUCTIONS))
 
 
 def obs(image=None, proprio=None, **extra):
