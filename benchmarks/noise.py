@@ -82,7 +82,7 @@ def measure_cell(job: spec.Job, threads: int, keys: Keys, path: str = MEASUREMEN
     import torch
 
     import evaluation
-    import intentvla_mini as ivm
+    import intentvla_policy
     import toy_env
     import train_toy
 
@@ -101,7 +101,7 @@ def measure_cell(job: spec.Job, threads: int, keys: Keys, path: str = MEASUREMEN
         print(f"training {job.name()} at {threads} thread(s) into {folder}", flush=True)
         jobs.train(dataclasses.replace(cfg, eval_episodes=0))
     train_seconds = time.time() - t0
-    policy = ivm.IntentVLAPolicy.from_pretrained(os.path.join(folder, spec.ROWS[job.row].variant))
+    policy = intentvla_policy.IntentVLAPolicy.from_pretrained(os.path.join(folder, spec.ROWS[job.row].variant))
     policy.eval()
     every = toy_env.episode_seeds(job.seed, EPISODE_SETS * SET_EPISODES, split="eval")
     rows = []

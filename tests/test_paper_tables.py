@@ -524,14 +524,16 @@ def test_committed_tables_render_from_the_committed_records():
     text = open(os.path.join(RESULTS, "tables.md")).read()
     records = committed_records()
     assert {r["seed"] for r in records}.isdisjoint(range(10)), "the suite runs on seeds nobody tuned on"
+    spreads = pt.training_spreads(records)  # every row's seed spread, over all its records (as rendered)
     for name, table in pt.TABLES.items():
         recs = pt.table_records(records, table)[0]
         if name == "lag_sweep":
-            lines = pt.render_lag_sweep(recs, table)
+            lines = pt.render_lag_sweep(recs, table, spreads)
         elif name == "replan":
             lines = pt.render_replan(recs, table)
         else:
-            claims = pt.main_claims(recs, table) if name == "main" else [pt.family_claim(recs, table, name)]
+            claims = (pt.main_claims(recs, table, spreads) if name == "main"
+                      else [pt.family_claim(recs, table, name, spreads)])
             lines = pt.render_grid(recs, table)[2:] + claims
         for line in lines:
             assert line in text, (name, line)
