@@ -34,7 +34,7 @@ What does not live here
     loop: ``train_toy.py``. Closed-loop evaluation, the metrics and the history ablations:
     ``evaluation.py``. The tasks and their instructions: ``toy_env.py``. Adapters over real
     backbones: their own module, an optional extra that registers them in the encoder
-    registries when it is imported (README, "Full-size backbones"). Why each default is what
+    registries when it is imported (docs/backbones.md). Why each default is what
     it is: ``docs/design_notes.md``. This file imports nothing of the project.
 
 Where the toy departs from the paper (each is said again beside its code)

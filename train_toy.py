@@ -1,6 +1,6 @@
 """Train frame-only and IntentVLA-mini on the aliased toy tasks, evaluate them, compare.
 
-    python train_toy.py                      # the main job (the README's results table)
+    python train_toy.py                      # the main job (its table: docs/results.md)
     python train_toy.py --help               # every flag
 
 What lives here, top to bottom
@@ -484,7 +484,7 @@ def pretrain_context_encoder(policy: ivp.IntentVLAPolicy, frames, geometry, step
     from ``lr`` to 10% on a cosine: with 300 constant-rate steps the place centres were still
     0.11 table units off on average (2.6 px), and the trained policies set the block down that
     far from a pad's centre, often outside it; 600 decayed steps at twice the rate bring it to
-    0.04 (the failed-episode traces and the measurements are in the README).
+    0.04 (the failed-episode traces and the measurements: docs/results.md).
 
     Returns {"loss": [...], "seconds": wall time}."""
     enc, cfg, device = policy.model.context_encoder, policy.config, policy.device

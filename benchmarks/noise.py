@@ -147,6 +147,7 @@ def cell_rows(measurements: list[dict], records: list[dict], spreads: dict) -> l
             p = sum(m["successes"] for m in one) / max(1, sum(m["episodes"] for m in one))
             two = by_threads[2]
             p2 = sum(m["successes"] for m in two) / sum(m["episodes"] for m in two) if two else float("nan")
+            set0_two = two[0]["successes"] / two[0]["episodes"] if two and two[0]["set"] == 0 else float("nan")
             recs = [r for r in records if r["row"] == job.row and r["task"] == task and r["cue_lag"] == job.cue_lag
                     and r["replan"] == job.replan]
             seed_rates = [r["success_rate"] for r in sorted(recs, key=lambda r: r["seed"])]
@@ -159,7 +160,7 @@ def cell_rows(measurements: list[dict], records: list[dict], spreads: dict) -> l
                         "seeds": [r["seed"] for r in sorted(recs, key=lambda r: r["seed"])],
                         "seed_part_sd": ((spreads.get(job.row) or 0.0) * p * (1 - p)) ** 0.5,
                         "record": same_seed[0] if same_seed else float("nan"),
-                        "set0": rates[0] if rates else float("nan")})
+                        "set0": rates[0] if rates else float("nan"), "set0_two_threads": set0_two})
     return out
 
 
@@ -225,19 +226,25 @@ def claim_list(records: list[dict], spreads: dict) -> list[tuple[str, object]]:
     return out
 
 
+def fmt(x, d: int = 2) -> str:
+    return "-" if x is None or x != x else f"{x:.{d}f}"
+
+
 def render_doc(measurements: list[dict], records: list[dict]) -> str:
     """docs/noise.md: the three parts side by side, the seed spread, and the sizes they imply."""
-    import math
-
     from benchmarks.paper_tables import stats
     spreads = stats.training_spreads(records)
+    out = render_parts(measurements, records, spreads) + render_spread(records, spreads) + render_sizes(records, spreads)
+    return "\n".join(out) + "\n"
+
+
+def render_parts(measurements: list[dict], records: list[dict], spreads: dict) -> list[str]:
+    """The page's head and the three parts of the measured cells side by side."""
+    import math
     cells = cell_rows(measurements, records, spreads)
     c_num = numerics_spread(cells)
     pooled = spreads.get(None)
-
-    def f(x, d=2):
-        return "-" if x is None or x != x else f"{x:.{d}f}"
-
+    f = fmt
     out = ["# The suite's noise, and the episodes and seeds a claim needs", "",
            "*How far apart two runs of one cell of the paper tables can land, from which of three causes, "
            "and how many evaluation episodes and seeds a claim needs for a noise band of about "
@@ -278,17 +285,36 @@ def render_doc(measurements: list[dict], records: list[dict]) -> str:
                    f"{len(same)} cells ({threads_said}); where it differs, the re-run is another draw of the "
                    "numerics part below.")
     if c_num is not None:
+        both = [c for c in cells if c["p_two_threads"] == c["p_two_threads"]]
+        on_set0 = sum(abs(c["set0"] - c["set0_two_threads"]) for c in both) / len(both)
+        on_all = sum(abs(c["p"] - c["p_two_threads"]) for c in both) / len(both)
         ratio = c_num / pooled if pooled else float("nan")
-        out.append(f"Numerics: the 2-thread trainings differ from the 1-thread ones by a spread c = {f(c_num, 3)} "
-                   f"beyond the binomial (pooled over the {sum(1 for c in cells if c['p_two_threads'] == c['p_two_threads'])} "
-                   f"cells, so known to within a factor of about two), {f(ratio)} times the seed spread c = {f(pooled, 3)} of the records. " + (
-                       "A changed bit in training moves a policy about as far as a new seed does (training "
-                       "amplifies it): a re-run on another CPU or thread count is one more draw of the seed part, "
-                       "not a separate bias, and only more seeds average it out." if 0.5 <= ratio <= 2 else
-                       "A changed bit in training moves a policy less than a new seed does: the numerics part is "
-                       "a small share of the seed part." if ratio < 0.5 else
-                       "A changed bit in training moves a policy further than a new seed of the records does: "
-                       "the thread count belongs in every comparison's settings (it is in the train key)."))
+        out.append(f"Numerics: on the same {SET_EPISODES} episodes (set 0) the 1- and 2-thread trainings land "
+                   f"{on_set0:.2f} apart on average, over all {EPISODE_SETS * SET_EPISODES} episodes {on_all:.2f} "
+                   f"({len(both)} cells): a changed bit in training changes which episodes succeed. Beyond the "
+                   f"binomial it adds a spread c = {f(c_num, 3)} ({f(ratio)} times the records' seed spread "
+                   f"c = {f(pooled, 3)}; a rough estimate from {len(both)} cells, each difference carrying a "
+                   f"binomial sd of about {math.sqrt(2 * 0.25 / (EPISODE_SETS * SET_EPISODES)):.2f}). " + (
+                       "It moves a policy about as far as a new seed does: a re-run on another CPU or thread "
+                       "count is one more draw of the seed part, and only more seeds average it out."
+                       if 0.5 <= ratio <= 2 else
+                       "It moves a policy's success much less than a new seed does: a re-run on another thread "
+                       "count is mostly a new binomial draw (more episodes average it out), and the seed part is "
+                       "the training itself." if ratio < 0.5 else
+                       "It moves a policy further than a new seed of the records does: the thread count belongs "
+                       "in every comparison's settings (it is in the train key)."))
+    return out
+
+
+def render_spread(records: list[dict], spreads: dict) -> list[str]:
+    """The seed spread c: its p (1 - p) shape per success level, and each row's."""
+    import math
+
+    import numpy as np
+
+    from benchmarks.paper_tables import stats
+    pooled, f = spreads.get(None), fmt
+    out: list[str] = []
     out += ["", "## The seed spread", "",
             "A new seed moves a cell of success p by sd sqrt(c p (1 - p)) beyond its binomial part "
             "(`stats.training_spread`): the trained policy behaves as if drawn with 1 / c episodes' worth of "
@@ -296,7 +322,6 @@ def render_doc(measurements: list[dict], records: list[dict]) -> str:
             "p (1 - p) shape, checked per success level over every cell the records ran on two or more seeds:", "",
             "| success level | cells | sd over seeds | binomial part | seed part | sqrt(c p (1 - p)), pooled c |",
             "|---|---|---|---|---|---|"]
-    import numpy as np
     cells_all: dict = {}
     for r in records:
         cells_all.setdefault((r["row"], r["task"], r["cue_lag"], r["replan"]), []).append(r)
@@ -312,7 +337,19 @@ def render_doc(measurements: list[dict], records: list[dict]) -> str:
     out += ["", f"Pooled c = {f(pooled, 3)}; each row's own (from its cells, used by the claim lines where a row has "
             f"{stats.SPREAD_MIN_CELLS} or more): " + ", ".join(f"{spec.ROWS[r].label} {c:.3f}" for r, c in
                                                                sorted(spreads.items(), key=lambda kv: str(kv[0])) if r), ""]
-    # sizes
+    return out
+
+
+def render_sizes(records: list[dict], spreads: dict) -> list[str]:
+    """The cost of a job, each claim's band now and the seeds it needs, the chosen sizes and the
+    verdicts projected at them."""
+    import math
+
+    import numpy as np
+
+    from benchmarks.paper_tables import stats
+    pooled = spreads.get(None)
+    out: list[str] = []
     costs = job_costs(records)
     fixed = float(np.median([v[0] for v in costs.values()])) if costs else float("nan")
     per_ep = float(np.median([v[1] for v in costs.values()])) if costs else float("nan")
@@ -369,7 +406,8 @@ def render_doc(measurements: list[dict], records: list[dict]) -> str:
             moved += word(before) != word(after)
             out.append(f"- {name}: {claim.words}: **{word(before)}** at {seeds_now} seeds -> **{word(after)}**")
         out += ["", f"{moved} of {len(claims)} claims would change verdict."]
-    return "\n".join(out) + "\n"
+    return out
+
 
 
 def write_doc(path: str = DOC) -> str:

@@ -72,8 +72,8 @@ def _job(fast: bool | None, out: str, **settings) -> TrainConfig:
 
 
 def default_job(fast: bool | None = None) -> TrainConfig:
-    """The main job: exactly ``TrainConfig()`` (what ``python train_toy.py`` runs, the README's
-    results table: seed 0, MoveBlockOutAndBack + MoveBlockToOtherGrid, runs/default). In FAST
+    """The main job: exactly ``TrainConfig()`` (what ``python train_toy.py`` runs, the table of
+    docs/results.md: seed 0, MoveBlockOutAndBack + MoveBlockToOtherGrid, runs/default). In FAST
     mode the same with ``FAST_BUDGETS`` in its own folder (runs/fast_default), so a FAST run
     never overwrites the real one."""
     return _job(fast, "runs/default")

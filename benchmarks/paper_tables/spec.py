@@ -14,7 +14,7 @@ import train_toy
 
 from .fingerprint import SIZES
 
-# Seeds 0-4 served to develop the default job and its recipe, 5-9 to report its README table:
+# Seeds 0-4 served to develop the default job and its recipe, 5-9 to report its seed table (docs/results.md):
 # the suite runs on seeds nobody tuned anything on.
 SUITE_SEEDS = (10, 11, 12)
 
