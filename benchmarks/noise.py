@@ -277,6 +277,11 @@ def render_parts(measurements: list[dict], records: list[dict], spreads: dict) -
             "included); *seed part sd*, sqrt(c p (1 - p)) with the row's seed spread c (below), the seed-to-seed "
             "part alone; *record, same seed* against *set 0*: the committed evaluation of this seed and this "
             "machine's re-run of it.", ""]
+    measured = [c for c in cells if c["set_sd"] == c["set_sd"]]
+    if measured:
+        ratio_sets = sum(c["set_sd"] ** 2 for c in measured) / sum(c["binomial_sd"] ** 2 for c in measured)
+        out.append(f"Binomial: over the {len(measured)} cells the disjoint sets vary {ratio_sets:.2f} times as much as "
+                   "the binomial variance says (1 when an evaluation's noise is all binomial).")
     if same:
         kept = {r.get("threads") for r in records if r["seed"] == CELLS[0].seed}
         threads_said = ("those records did not keep their thread count (1 or 2)" if None in kept
