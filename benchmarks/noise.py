@@ -202,13 +202,22 @@ def job_costs(records: list[dict]) -> dict:
 def table_minutes(table, costs: dict, episodes: int) -> float:
     """Minutes of jobs one seed of ``table`` costs at ``episodes`` per task (trainings shared by
     the replan intervals counted once)."""
+    return jobs_minutes(spec.jobs_of(table, [0]), costs, episodes)
+
+
+def jobs_minutes(jobs_: list, costs: dict, episodes: int) -> float:
     total, trained = 0.0, set()
-    for job in spec.jobs_of(table, [0]):
+    for job in jobs_:
         fixed, per_episode = costs.get((job.row, job.group), (float("nan"), float("nan")))
         key = (job.row, job.group, job.cue_lag)
         total += (0.0 if key in trained else fixed) + per_episode * episodes
         trained.add(key)
     return total
+
+
+def suite_minutes(costs: dict, episodes: int) -> float:
+    """Minutes of jobs one seed of every table costs (a job two tables share counted once)."""
+    return jobs_minutes(spec.jobs_to_run(spec.TABLES, [0]), costs, episodes)
 
 
 def claim_list(records: list[dict], spreads: dict) -> list[tuple[str, object]]:
@@ -401,7 +410,10 @@ def render_sizes(records: list[dict], spreads: dict) -> list[str]:
                 f"minutes of jobs, so {chosen} seeds of it {chosen * main_minutes / 60:.0f} hours on one core. Out of "
                 "reach at that size (seeds each needs), because each rests on a subset of the tasks, 2 to 6 cells a "
                 "seed where the task average has 8: " + ("; ".join(beyond) if beyond else "none") + ". They stay "
-                "within noise at this scale unless their gap is large.", ""]
+                "within noise at this scale unless their gap is large.",
+                "", f"The suite's default `--seeds` stays the three committed ones: {chosen} seeds of every table "
+                f"would be {chosen * suite_minutes(costs, SET_EPISODES) / 60:.0f} hours of jobs on one core (a report "
+                f"run passes its seeds: `--seeds` with {chosen} of them).", ""]
         out += [f"Projected at {chosen} seeds ({SET_EPISODES} episodes), the means held where they are (a "
                 "projection, not a measurement: a re-run moves the means too):", ""]
         moved = 0
