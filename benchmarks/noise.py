@@ -182,20 +182,15 @@ def numerics_spread(cells: list[dict]) -> float | None:
 def job_costs(records: list[dict]) -> dict:
     """Per (row, group): the median minutes of a job's fixed part (demos, pretrainings,
     training) and of its evaluation per episode per task, from the committed job times and
-    the records' evaluation times."""
+    the records' evaluation times (``suite_cost.job_parts``; the suite's jobs ran
+    SET_EPISODES episodes per task)."""
     import statistics
+
+    from benchmarks import suite_cost
     kept = read_json(os.path.join(SUITE_OUT, jobs.JOB_SECONDS_FILE))
     parts: dict = {}
-    for name, seconds in kept.items():
-        seed, setting, row = name.split("/")
-        group = setting.split("-lag")[0]
-        mine = [r for r in records if f"seed{r['seed']}" == seed and r["group"] == group and r["row"] == row
-                and spec.Job(row, group, r["cue_lag"], r["replan"], r["seed"]).name() == name]
-        if not mine or not seconds:
-            continue
-        evals = sum(r["eval_seconds"] for r in mine)
-        per_episode = evals / 60 / sum(r["n_episodes"] for r in mine)
-        parts.setdefault((row, group), []).append(((seconds - evals) / 60, per_episode * len(mine)))
+    for job, (wall, _, evals) in suite_cost.job_parts(kept, records).items():
+        parts.setdefault((job.row, job.group), []).append(((wall - evals) / 60, evals / 60 / SET_EPISODES))
     return {k: (statistics.median(f for f, _ in v), statistics.median(e for _, e in v)) for k, v in parts.items()}
 
 
