@@ -197,10 +197,13 @@ def claim_side(recs, row: str, tasks, spreads: dict | None = None, **match) -> S
     over its seeds, the number of seeds, the mean episodes per task and seed, and the row's
     spread from ``spreads`` (``training_spreads``; None: none known)."""
     sel = [r for r in select(recs, row=row, **match) if r["task"] in tasks]
-    return _side(sel, lambda r: r["task"], (spreads or {}).get(row, (spreads or {}).get(None)))
+    return _side(sel, lambda r: r["task"], row, spreads)
 
 
-def _side(sel, key, spread) -> Side:
+def _side(sel, key, row: str, spreads: dict | None) -> Side:
+    """The Side of records ``sel``, one cell per ``key(record)``, with ``row``'s spread in
+    ``spreads`` (the pooled one where the row has none of its own)."""
+    spread = (spreads or {}).get(row, (spreads or {}).get(None))
     cells: dict = {}
     for r in sel:
         cells.setdefault(key(r), []).append(r["success_rate"])
@@ -343,7 +346,7 @@ def seeds_for_band(claim: Claim, episodes: float, band: float) -> int | None:
 def pooled_side(recs, row: str, lags, spreads: dict | None = None) -> Side:
     """A ``noise`` side of a row over several cue lags: one cell per (task, lag)."""
     return _side([r for r in recs if r["row"] == row and r["cue_lag"] in lags], lambda r: (r["task"], r["cue_lag"]),
-                 (spreads or {}).get(row, (spreads or {}).get(None)))
+                 row, spreads)
 
 
 def lag_sweep_claims(recs, table: Table, spreads: dict | None = None) -> list[str]:
