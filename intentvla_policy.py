@@ -1,32 +1,23 @@
 """IntentVLA-mini's policy: the LeRobot-style wrapper a user calls, over the network of
 ``intentvla_mini.py`` (as LeRobot's ``ACTPolicy`` wraps ``ACT``).
 
-What lives here
-    the boundary           every input checked once, with an error naming the value and what
-                           is accepted: ``prepare_images`` (frames to float in [0, 1]),
-                           ``check_finite``, ``check_encoders`` (a plugged q_psi or g_phi tried
-                           once when the policy is built)
-    ``IntentVLAPolicy``    the tokenizer; normalisation of proprio and actions (statistics from
-                           the demos, stored beside the weights); ``compute_loss`` (L_flow on a
-                           user batch) and ``generate_chunks``; the rollout API ``reset`` /
-                           ``select_action`` (frame buffer, action queue, memory bank) and
-                           ``sample_chunks``; ``save_pretrained`` / ``from_pretrained``
-                           (config.json, normalization.json, model.pt: each written atomically,
-                           loaded without unpickling code)
-    ``Rollout``            the state of one closed-loop episode, so that ``select_actions``
-                           steps many episodes in one forward pass
+What lives here: the boundary (``prepare_images``, ``check_finite``, ``check_encoders``: every
+input checked once, with an error naming the value and what is accepted); ``IntentVLAPolicy``
+(tokenizer, normalisation of proprio and actions, ``compute_loss`` / ``generate_chunks``, the
+rollout API ``reset`` / ``select_action`` / ``sample_chunks``, and ``save_pretrained`` /
+``from_pretrained``: config.json, normalization.json, model.pt, each written atomically and
+loaded without unpickling code); ``Rollout``, the state of one closed-loop episode, so that
+``select_actions`` steps many episodes in one forward pass.
 
-What does not live here
-    The network and its config: ``intentvla_mini.py``. The tasks and their instructions:
-    ``toy_env.py`` (a run sets ``IntentVLAConfig.instructions`` from its tasks). Damage to
-    the history at evaluation (the history ablations): ``evaluation.py``, through a rollout's
-    ``history_transform``.
+What does not live here: the network and its config (``intentvla_mini.py``); the tasks and
+their instructions (``toy_env.py``); what training computes from demos with a policy (the
+normalisation statistics, cached g_phi tokens, q_psi bank entries: ``train_toy.py``); the
+history ablations (``evaluation.py``, through a rollout's ``history_transform``).
 """
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import json
 import os
 from collections import deque
@@ -125,15 +116,6 @@ def check_encoders(net: "IntentVLA", text_ids: Tensor) -> None:
                              f"{k} frames; expected {(k, N_SPECIAL, cfg.history_dim)}")
 
 
-def _autocast(method: Callable) -> Callable:
-    """Run a policy method inside ``self.autocast()`` (config.autocast_dtype)."""
-    @functools.wraps(method)
-    def wrapped(self, *args, **kwargs):
-        with self.autocast():
-            return method(self, *args, **kwargs)
-    return wrapped
-
-
 @dataclasses.dataclass
 class Rollout:
     """The state of one closed-loop episode: past frames by step, the memory bank (memory
@@ -224,22 +206,6 @@ class IntentVLAPolicy(nn.Module):
         return [] if self._own_tokenizer() else self.tokenizer.unknown_words(text)
 
     # ------------------------------------------------------------------ normalisation
-    @staticmethod
-    def compute_normalization(proprio, actions) -> dict[str, list[float]]:
-        """Statistics from demo arrays (N, P) and (N, d_a): proprio mean/std, action min/max per
-        dimension. Proprio is standardised; actions are mapped min..max -> -1..1 (GR00T's)."""
-        proprio, actions = np.asarray(proprio, np.float64), np.asarray(actions, np.float64)
-        for name, arr in (("proprio", proprio), ("actions", actions)):
-            if arr.ndim != 2 or len(arr) == 0 or not np.isfinite(arr).all():
-                raise ValueError(f"{name}: got shape {arr.shape} (or NaN/inf); accepted: "
-                                 "a non-empty finite (N, dim) array")
-        std = proprio.std(0)
-        lo, hi = actions.min(0), actions.max(0)
-        flat = hi - lo < 1e-6  # a constant action dimension: widen so the map stays defined
-        lo, hi = np.where(flat, lo - 1, lo), np.where(flat, hi + 1, hi)
-        return {"proprio_mean": proprio.mean(0).tolist(), "proprio_std": np.maximum(std, 1e-3).tolist(),
-                "action_min": lo.tolist(), "action_max": hi.tolist()}
-
     def set_normalization(self, stats: dict) -> None:
         dims = {"proprio_mean": self.config.proprio_dim, "proprio_std": self.config.proprio_dim,
                 "action_min": self.config.action_dim, "action_max": self.config.action_dim}
@@ -330,42 +296,6 @@ class IntentVLAPolicy(nn.Module):
             out["intent"] = self._ids(torch.as_tensor(batch["intent"]).reshape(-1), "intent", (b,), cfg.num_intents)
         return out
 
-    @torch.no_grad()
-    def encode_history_frames(self, frames, batch_size: int = 512) -> Tensor:
-        """Per-frame tokens (N, 5, d_h) of g_phi's per-frame stage, for caching: with a frozen
-        encoder, compute them once per dataset frame and pass windows of them as
-        batch['history_tokens']. frames: uint8 (N,S,S,3) or float (N,3,S,S)."""
-        enc = self.model.history_encoder
-        if enc is None or not is_per_frame(enc):
-            raise bad_value("history_encoder", f"{self.config.variant}/{self.config.history_encoder}",
-                            "an intent or memory policy whose g_phi has per-frame tokens (encode_frames, mix)")
-        frames = self.prepare_images(frames, "frames")
-        with self.autocast():
-            return torch.cat([enc.encode_frames(frames[i: i + batch_size]).float()
-                              for i in range(0, len(frames), batch_size)])
-
-    @torch.no_grad()
-    def memory_entries(self, images, proprio, instruction_ids, batch_size: int = 512) -> Tensor:
-        """Bank entries (N, 5, d) of q_psi for frames (N,...), proprio (N, P) in env units and
-        instruction_ids (N, T), by the current weights in eval mode (``IntentVLA.memory_entry``):
-        a memory policy with memory_entries='context' trains on banks of these, rebuilt as
-        q_psi trains (``train_toy.DemoBatches.refresh_memory``)."""
-        if self.config.variant != "memory" or self.config.memory_entries != "context":
-            raise bad_value("memory_entries", f"{self.config.variant}/{self.config.memory_entries}",
-                            "a memory policy with memory_entries='context'")
-        frames = self.prepare_images(images, "frames")
-        proprio = self.normalize_proprio(self._vector(proprio, "proprio", (len(frames), self.config.proprio_dim)))
-        ids = torch.as_tensor(instruction_ids, dtype=torch.long, device=self.device)
-        was_training = self.training
-        self.eval()
-        try:
-            with self.autocast():
-                return torch.cat([self.model.memory_entry(frames[i: i + batch_size], ids[i: i + batch_size],
-                                                          proprio[i: i + batch_size])
-                                  for i in range(0, len(frames), batch_size)])
-        finally:
-            self.train(was_training)
-
     # ------------------------------------------------------------------ loss and sampling
     def draw_flow(self, n_rows: int) -> dict:
         """The random part of L_flow for n_rows samples: noise eps ~ N(0, I) and flow times s
@@ -381,10 +311,13 @@ class IntentVLAPolicy(nn.Module):
         through forward) can wrap the policy."""
         return self.compute_loss(batch)
 
-    @_autocast
     def compute_loss(self, batch: dict) -> Tensor:
         """L_flow on one user batch; flow_noise / flow_time are drawn here unless the caller
         drew them (``draw_flow``, e.g. once for all data-parallel ranks)."""
+        with self.autocast():
+            return self._loss(batch)
+
+    def _loss(self, batch: dict) -> Tensor:
         inputs = self.model_batch(batch)
         if "actions" not in inputs:
             raise ValueError("compute_loss needs batch['actions'] (B, H, d_a), the target chunks")
@@ -397,12 +330,12 @@ class IntentVLAPolicy(nn.Module):
         return self.model({**inputs, "flow_noise": noise, "flow_time": s})
 
     @torch.no_grad()
-    @_autocast
     def generate_chunks(self, batch: dict, n: int = 1) -> Tensor:
         """n independent chunks per batch row: (B, n, H, d_a) in env units, clipped to [-1, 1]."""
         if not isinstance(n, int) or n < 1:
             raise bad_value("n", n, "an integer >= 1")
-        return self.unnormalize_actions(self.model.sample(self.model_batch(batch), n)).clamp(-1, 1)
+        with self.autocast():
+            return self.unnormalize_actions(self.model.sample(self.model_batch(batch), n)).clamp(-1, 1)
 
     # ------------------------------------------------------------------ rollout API
     def reset(self) -> None:

@@ -7,8 +7,10 @@ What lives here, top to bottom
     * ``TrainConfig``: every setting of a run, with the model's ``IntentVLAConfig`` inside it
       (one field each, its docstring is its ``--help``); ``toy_model_config``, the model
       defaults with the toy's default vocabulary (``TOY_INSTRUCTIONS``, from toy_env.TASKS).
-    * Data: ``load_demos`` (cached expert demos), ``DemoBatches`` (demo tables -> the batches
-      ``IntentVLAPolicy.compute_loss`` takes: balanced over tasks, with cached history tokens).
+    * Data: ``load_demos`` (cached expert demos); what a policy computes once from them
+      (``normalization_from_demos``, ``history_frame_tokens``, ``context_memory_entries``);
+      ``DemoBatches`` (demo tables -> the batches ``IntentVLAPolicy.compute_loss`` takes:
+      balanced over tasks, with cached history tokens).
     * The geometry pretrainings that stand in for the backbones' own: ``pretrain_context_encoder``
       (q_psi) and ``pretrain_history_encoder`` (g_phi, no intent labels, frozen afterwards).
     * ``train_policy``: AdamW with warm-up, a late cosine decay and gradient clipping; resume,
@@ -345,6 +347,64 @@ def _has(table, key: str) -> bool:
     return key in table if isinstance(table, dict) else hasattr(table, key)
 
 
+def normalization_from_demos(proprio, actions) -> dict[str, list[float]]:
+    """Statistics from demo arrays (N, P) and (N, d_a) for ``IntentVLAPolicy.set_normalization``:
+    proprio mean/std, action min/max per dimension. Proprio is standardised; actions are mapped
+    min..max -> -1..1 (GR00T's)."""
+    proprio, actions = np.asarray(proprio, np.float64), np.asarray(actions, np.float64)
+    for name, arr in (("proprio", proprio), ("actions", actions)):
+        if arr.ndim != 2 or len(arr) == 0 or not np.isfinite(arr).all():
+            raise ValueError(f"{name}: got shape {arr.shape} (or NaN/inf); accepted: "
+                             "a non-empty finite (N, dim) array")
+    std = proprio.std(0)
+    lo, hi = actions.min(0), actions.max(0)
+    flat = hi - lo < 1e-6  # a constant action dimension: widen so the map stays defined
+    lo, hi = np.where(flat, lo - 1, lo), np.where(flat, hi + 1, hi)
+    return {"proprio_mean": proprio.mean(0).tolist(), "proprio_std": np.maximum(std, 1e-3).tolist(),
+            "action_min": lo.tolist(), "action_max": hi.tolist()}
+
+
+@torch.no_grad()
+def history_frame_tokens(policy: ivp.IntentVLAPolicy, frames, batch_size: int = 512) -> torch.Tensor:
+    """Per-frame tokens (N, 5, d_h) of g_phi's per-frame stage, for caching: with a frozen
+    encoder, compute them once per dataset frame and pass windows of them as
+    batch['history_tokens']. frames: uint8 (N,S,S,3) or float (N,3,S,S)."""
+    enc = policy.model.history_encoder
+    if enc is None or not ivm.is_per_frame(enc):
+        raise ivm.bad_value("history_encoder", f"{policy.config.variant}/{policy.config.history_encoder}",
+                            "an intent or memory policy whose g_phi has per-frame tokens (encode_frames, mix)")
+    frames = policy.prepare_images(frames, "frames")
+    with policy.autocast():
+        return torch.cat([enc.encode_frames(frames[i: i + batch_size]).float()
+                          for i in range(0, len(frames), batch_size)])
+
+
+@torch.no_grad()
+def context_memory_entries(policy: ivp.IntentVLAPolicy, images, proprio, instruction_ids,
+                           batch_size: int = 512) -> torch.Tensor:
+    """Bank entries (N, 5, d) of q_psi for frames (N,...), proprio (N, P) in env units and
+    instruction_ids (N, T), by the current weights in eval mode (``IntentVLA.memory_entry``):
+    a memory policy with memory_entries='context' trains on banks of these, rebuilt as q_psi
+    trains (``DemoBatches.refresh_memory``)."""
+    cfg = policy.config
+    if cfg.variant != "memory" or cfg.memory_entries != "context":
+        raise ivm.bad_value("memory_entries", f"{cfg.variant}/{cfg.memory_entries}",
+                            "a memory policy with memory_entries='context'")
+    frames = policy.prepare_images(images, "frames")
+    proprio = ivp.check_finite(proprio, "proprio", (len(frames), cfg.proprio_dim)).to(policy.device)
+    proprio = policy.normalize_proprio(proprio)
+    ids = torch.as_tensor(instruction_ids, dtype=torch.long, device=policy.device)
+    was_training = policy.training
+    policy.eval()
+    try:
+        with policy.autocast():
+            return torch.cat([policy.model.memory_entry(frames[i: i + batch_size], ids[i: i + batch_size],
+                                                        proprio[i: i + batch_size])
+                              for i in range(0, len(frames), batch_size)])
+    finally:
+        policy.train(was_training)
+
+
 class DemoBatches:
     """Demo tables (one per task) as the batches ``IntentVLAPolicy.compute_loss`` takes.
 
@@ -391,7 +451,7 @@ class DemoBatches:
             cols["episode"].append(episode + episodes)
             cols["step"].append(np.asarray(d["step"]).reshape(-1))
             if cache:  # once per dataset frame: training then runs only g_phi's cross-frame stage
-                cols["tokens"].append(policy.encode_history_frames(images))
+                cols["tokens"].append(history_frame_tokens(policy, images))
             n_episodes = int(episode.max()) + 1
             n_held = max(1, n_episodes // 10)
             self.train_rows.append(torch.from_numpy(np.flatnonzero(episode < n_episodes - n_held) + rows))
@@ -418,7 +478,7 @@ class DemoBatches:
         old (a bank recomputed per sample would cost a q_psi pass per bank slot)."""
         cfg = self.config
         entries = (self.frame_tokens if cfg.memory_entries == "history"
-                   else policy.memory_entries(self.images, self.proprio, self.instruction_ids))
+                   else context_memory_entries(policy, self.images, self.proprio, self.instruction_ids))
         self.memory = ivm.build_memory_banks(entries, self.episode, self.step, cfg.memory_length)
 
     def __len__(self) -> int:
@@ -724,7 +784,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
     seed_everything(cfg.seed)
     table = concat_demos(demos)
     policy = ivp.IntentVLAPolicy(cfg.model_config(variant))
-    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"]))
+    policy.set_normalization(normalization_from_demos(table["proprio"], table["actions"]))
     opt = make_optimizer(policy.parameters(), cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)  # the batches' random stream
     log = {"step": [], "loss": [], "held_out_loss": [], "gate": [], "lr": [],

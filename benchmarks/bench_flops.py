@@ -190,7 +190,7 @@ def build_row(row: str, demos: dict, seed: int):
     train_toy.seed_everything(seed)
     table = train_toy.concat_demos(demos)
     policy = ivp.IntentVLAPolicy(cfg.model_config(variant))
-    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"]))
+    policy.set_normalization(train_toy.normalization_from_demos(table["proprio"], table["actions"]))
     with contextlib.redirect_stdout(io.StringIO()):  # the pretrainings' own report lines
         train_toy.pretrain_encoders(policy, variant, cfg, table, {})
     data = train_toy.DemoBatches(policy, list(demos.values()), cfg.batch_size)

@@ -53,7 +53,7 @@ def run(name: str, demos, train_eps, test_eps, args) -> dict:
         kw.update(history_encoder=parts[1], freeze_history_encoder=parts[2] == "frozen")
     torch.manual_seed(args.seed)
     policy = ivp.IntentVLAPolicy(ivm.IntentVLAConfig(**kw))
-    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(demos.proprio, demos.actions))
+    policy.set_normalization(tt.normalization_from_demos(demos.proprio, demos.actions))
     t0 = time.time()
     note = ""
     if variant == "intent" and parts[2] == "frozen":

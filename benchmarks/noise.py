@@ -125,9 +125,21 @@ EPISODE_CHOICES = (50, 100, 200)  # evaluation episodes per task the sizing comp
 SUCCESS_LEVELS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.7), (0.7, 0.9), (0.9, 1.01))
 
 
-def suite_records() -> list[dict]:
+# The table re-run at the size the report chooses for it: the components table needs 5 seeds
+# for +-0.05 (the sizes table), the cheapest of the claims left within noise to bring there.
+RESIZED_TABLE = "components"
+RESIZED_SEEDS = (10, 11, 12, 13, 14)
+
+
+def all_suite_records() -> list[dict]:
     from benchmarks.paper_tables.records import RecordStore
     return [r for r in RecordStore(SUITE_OUT).read() if "replaced_by" not in r]
+
+
+def suite_records() -> list[dict]:
+    """The records of the suite's seeds: what the spread, the bands and the sizes are measured on
+    (the tables render the same seeds)."""
+    return [r for r in all_suite_records() if r["seed"] in spec.SUITE_SEEDS]
 
 
 def cell_rows(measurements: list[dict], records: list[dict], spreads: dict) -> list[dict]:
@@ -234,11 +246,13 @@ def fmt(x, d: int = 2) -> str:
     return "-" if x is None or x != x else f"{x:.{d}f}"
 
 
-def render_doc(measurements: list[dict], records: list[dict]) -> str:
-    """docs/noise.md: the three parts side by side, the seed spread, and the sizes they imply."""
+def render_doc(measurements: list[dict], records: list[dict], resized_records: list[dict] = ()) -> str:
+    """docs/noise.md: the three parts side by side, the seed spread, the sizes they imply, and
+    one table re-run at its size (``resized_records``: every seed's records)."""
     from benchmarks.paper_tables import stats
     spreads = stats.training_spreads(records)
-    out = render_parts(measurements, records, spreads) + render_spread(records, spreads) + render_sizes(records, spreads)
+    out = (render_parts(measurements, records, spreads) + render_spread(records, spreads)
+           + render_sizes(records, spreads) + render_resized(list(resized_records), spreads))
     return "\n".join(out) + "\n"
 
 
@@ -422,8 +436,55 @@ def render_sizes(records: list[dict], spreads: dict) -> list[str]:
 
 
 
+def relation_states(claim) -> list[str]:
+    """Each relation of a claim on its own: 'holds', 'fails' or 'within noise' (``check_relations``)."""
+    from benchmarks.paper_tables import stats
+    words = {True: "holds", False: "fails", stats.NOISE: "within noise", None: "-"}
+    return [words[stats.check_relations([rel])[0]] for rel in claim.relations]
+
+
+def render_resized(records: list[dict], spreads: dict) -> list[str]:
+    """``RESIZED_TABLE``'s claim measured at ``RESIZED_SEEDS`` beside the same claim on the
+    suite's seeds: which of its relations, and whether the claim, move from within noise to
+    resolved once the table is re-run at the size the sizing chose (the rows' spreads c held
+    at their values on the suite's seeds, so only the seeds and the means change)."""
+    from benchmarks.paper_tables import stats
+    table = spec.TABLES[RESIZED_TABLE]
+    command = (f"python -m benchmarks.paper_tables --tables {RESIZED_TABLE} --seeds "
+               + " ".join(map(str, RESIZED_SEEDS)))
+    out = ["", f"## The {RESIZED_TABLE} table re-run at {len(RESIZED_SEEDS)} seeds", "",
+           f"`{command}`, 50 episodes per task; then `python -m benchmarks.paper_tables --render` (the tables on the "
+           "suite's seeds again: the seeds beyond its three serve this check only) and "
+           "`python -m benchmarks.noise --render`.", ""]
+
+    def claim_at(seeds):
+        recs, _ = stats.table_records([r for r in records if r["seed"] in seeds], table)
+        return (stats.family_claim_of(recs, table, RESIZED_TABLE, spreads) if recs else None,
+                sorted({r["seed"] for r in recs}))
+    before, seeds_before = claim_at(spec.SUITE_SEEDS)
+    after, seeds_after = claim_at(RESIZED_SEEDS)
+    if before is None or seeds_after != sorted(RESIZED_SEEDS):
+        return out + [f"Not measured yet: the records hold {RESIZED_TABLE} on seeds "
+                      f"{', '.join(map(str, seeds_after)) or 'none'}.", ""]
+    word = lambda line: line.split("**")[1]  # noqa: E731
+    out += [f"- seeds {', '.join(map(str, seeds_before))}: {before.line()}",
+            f"- seeds {', '.join(map(str, seeds_after))}: {after.line()}", "",
+            "| relation | seeds " + ", ".join(map(str, seeds_before)) + " | seeds " + ", ".join(map(str, seeds_after)) + " |",
+            "|---|---|---|"]
+    names = [f"{spec.ROWS[a.row].label} {op} {spec.ROWS[b.row].label}" for a, op, b in after.relations]
+    moved_rel = 0
+    for name, s0, s1 in zip(names, relation_states(before), relation_states(after)):
+        moved_rel += s0 == "within noise" and s1 != "within noise"
+        out.append(f"| {name} | {s0} | {s1} |")
+    moved = word(before.line()).startswith("within noise") and not word(after.line()).startswith("within noise")
+    out += ["", f"Moved from within noise to resolved: {int(moved)} of 1 claim, {moved_rel} of "
+            f"{sum(s == 'within noise' for s in relation_states(before))} relations within noise at "
+            f"{len(seeds_before)} seeds.", ""]
+    return out
+
+
 def write_doc(path: str = DOC) -> str:
-    text = render_doc(read_measurements(), suite_records())
+    text = render_doc(read_measurements(), suite_records(), all_suite_records())
     from run_utils import atomic_write
     atomic_write(path, lambda f: f.write(text.encode()))
     return path

@@ -108,7 +108,7 @@ def probe_task(policy: ivp.IntentVLAPolicy, demos) -> dict:
     frames = policy.prepare_images(demos.images[np.unique(np.concatenate([window.ravel(), rows]))], "images")
     index = {r: i for i, r in enumerate(np.unique(np.concatenate([window.ravel(), rows])))}
     with torch.no_grad():
-        tokens = policy.encode_history_frames(frames)  # (n, 5, d_h)
+        tokens = train_toy.history_frame_tokens(policy, frames)  # (n, 5, d_h)
         pixels = enc.downsample(frames)  # what g_phi's per-frame stage reads
         w = torch.as_tensor(np.vectorize(index.get)(window))
         cur = torch.as_tensor([index[r] for r in rows])

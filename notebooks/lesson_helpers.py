@@ -204,7 +204,7 @@ def pretrained_encoders(cfg: TrainConfig, demos: dict) -> dict:
     geometry-pretrained context encoder of ``pretrained_context_encoder``, "history": an intent
     policy whose g_phi went through ``train_toy.pretrain_history_encoder`` with cfg's step counts}."""
     table = tt.concat_demos(demos)
-    stats = ivp.IntentVLAPolicy.compute_normalization(table["proprio"], table["actions"])
+    stats = tt.normalization_from_demos(table["proprio"], table["actions"])
     weights = tt.pretrained_context_encoder(cfg, table)[0]
     seed_everything(cfg.seed)
     frame = ivp.IntentVLAPolicy(cfg.model_config("frame"))
@@ -954,7 +954,7 @@ def history_embeddings(policy: ivp.IntentVLAPolicy, images, episode, step, rows=
     enc = policy.model.history_encoder
     if enc is None or not ivm.is_per_frame(enc):
         raise ivm.bad_value("policy", policy.config.variant, "an intent / memory policy with a per-frame history encoder")
-    tokens = policy.encode_history_frames(images)  # (N, 5, d_h), once per frame
+    tokens = tt.history_frame_tokens(policy, images)  # (N, 5, d_h), once per frame
     window = torch.from_numpy(ivm.history_indices(episode, step, policy.config.encoder_window()))
     rows = torch.arange(len(window)) if rows is None else torch.as_tensor(np.asarray(rows), dtype=torch.long)
     out = []

@@ -47,7 +47,7 @@ def make_demos(n_episodes=2, T=6, size=16, seed=0):
 
 def one_training_step(policy, demos):
     """Normalise, batch all rows, one AdamW step. Returns the parameters before the step."""
-    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
+    policy.set_normalization(tt.normalization_from_demos(demos["proprio"], demos["actions"]))
     data = tt.DemoBatches(policy, [demos], 4)
     before = {k: v.detach().clone() for k, v in policy.named_parameters()}
     opt = tt.make_optimizer(policy.parameters(), 1e-2)
@@ -282,7 +282,7 @@ def test_qwen3_vl_context_encoder_trains_the_whole_policy(word_tokenizer):
     assert policy.select_action({"image": make_demos()["images"][0], "proprio": np.zeros(3)}).shape == (3,)
     # the raw-history baseline feeds its past frames as more images; a frozen VLM must match d_model
     raw = ivp.IntentVLAPolicy(tiny("raw_last", context_encoder="qwen3_vl", context_encoder_kwargs=kwargs))
-    raw.set_normalization(ivp.IntentVLAPolicy.compute_normalization(make_demos()["proprio"], make_demos()["actions"]))
+    raw.set_normalization(tt.normalization_from_demos(make_demos()["proprio"], make_demos()["actions"]))
     assert torch.isfinite(raw.compute_loss(tt.DemoBatches(raw, [make_demos()], 4).batch(torch.arange(3))))
     with pytest.raises(ValueError, match=r"hidden size 32 != d_model 64 with freeze_context_encoder=True"):
         ivp.IntentVLAPolicy(tiny("frame", d_model=64, freeze_context_encoder=True, context_encoder="qwen3_vl",

@@ -71,7 +71,7 @@ def build(variant, demos=None, **kw):
     torch.manual_seed(0)
     policy = ivp.IntentVLAPolicy(tiny(variant, **kw))
     demos = make_demos() if demos is None else demos
-    policy.set_normalization(ivp.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"]))
+    policy.set_normalization(tt.normalization_from_demos(demos["proprio"], demos["actions"]))
     if policy.model.history_encoder is not None:  # the default route: pretrained, then frozen
         tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"],
                                    demos["step"], frame_steps=2, window_steps=2, frame_batch=4, window_batch=4)
@@ -351,7 +351,7 @@ def test_only_camera_and_register_tokens_leave_the_history_encoder(kind):
         assert enc(frames).shape == (2, 5 * cfg.history_k, cfg.history_dim)
         assert enc.encode_frames(frames[0]).shape == (cfg.history_k, 5, cfg.history_dim)
     policy, data, _ = build("intent", history_encoder=kind)
-    assert policy.encode_history_frames(data.images).shape == (len(data), 5, 32)
+    assert tt.history_frame_tokens(policy, data.images).shape == (len(data), 5, 32)
     assert policy.model.history_encoder.pretrain_steps.item() == 4
 
 
@@ -367,7 +367,7 @@ def test_pretraining_learns_geometry_then_freezes(kind):
                                      window_batch=16, lr=3e-3)
     # phase 1: the camera token of a single frame tells where the square is (R^2 of x)
     with torch.no_grad():
-        pred = enc.camera_head(policy.encode_history_frames(demos["images"])[:, 0])[:, 0]
+        pred = enc.camera_head(tt.history_frame_tokens(policy, demos["images"])[:, 0])[:, 0]
     x = torch.as_tensor(demos["geometry"][:, 0])
     x = (x - x.mean()) / x.std()
     assert 1 - ((pred - x) ** 2).mean().item() > 0.9
@@ -542,7 +542,7 @@ def test_save_load_round_trip_and_corrupt_files(tmp_path):
 
 def test_normalisation_round_trip():
     demos = make_demos()
-    stats = ivp.IntentVLAPolicy.compute_normalization(demos["proprio"], demos["actions"])
+    stats = tt.normalization_from_demos(demos["proprio"], demos["actions"])
     policy = ivp.IntentVLAPolicy(tiny("frame"))
     policy.set_normalization(stats)
     a = torch.as_tensor(demos["actions"])

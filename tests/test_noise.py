@@ -47,5 +47,31 @@ def test_numerics_spread_is_what_a_thread_change_adds_beyond_the_binomial():
 def test_docs_noise_is_rendered_from_the_committed_measurements_and_records():
     with open(os.path.join(ROOT, "docs", "noise.md")) as f:
         committed = f.read()
-    assert committed == noise.render_doc(noise.read_measurements(), noise.suite_records()), \
+    assert committed == noise.render_doc(noise.read_measurements(), noise.suite_records(), noise.all_suite_records()), \
         "docs/noise.md is stale: python -m benchmarks.noise --render"
+
+
+def components_records(seeds, gap_of_seed):
+    """Records of the components table: every task, each row at a fixed success except the
+    full model, ``gap_of_seed(seed)`` above the fusion-only row."""
+    table = spec.TABLES["components"]
+    level = {"frame": 0.3, "intent_current": 0.3, "intent_no_token": 0.5}
+    return [{"row": row, "task": task, "seed": seed, "group": group, "cue_lag": 0, "replan": table.replans[0],
+             "n_episodes": 50, "success_rate": level.get(row, 0.5 + gap_of_seed(seed))}
+            for seed in seeds for group in table.groups for task in spec.group_tasks(group) for row in table.rows]
+
+
+def test_the_resized_table_counts_the_claims_and_relations_that_resolve():
+    spreads = {None: 0.05}
+    # full 0.07 ahead of fusion only on 8 tasks: the band is about 0.076 on 3 seeds, 0.059 on 5
+    recs = components_records(noise.RESIZED_SEEDS, lambda seed: 0.07)
+    lines = noise.render_resized(recs, spreads)
+    table = [line for line in lines if line.startswith("| ") and not line.startswith("| relation")]
+    assert table[-1] == "| IntentVLA-mini (K = 16) > history fusion only, no intent token | within noise | holds |"
+    assert "Moved from within noise to resolved: 1 of 1 claim, 1 of 1 relations" in "\n".join(lines)
+    # no gap: within noise on both
+    level = "\n".join(noise.render_resized(components_records(noise.RESIZED_SEEDS, lambda seed: 0.0), spreads))
+    assert "Moved from within noise to resolved: 0 of 1 claim, 0 of 1 relations" in level
+    # the extra seeds not run yet
+    partial = components_records(spec.SUITE_SEEDS, lambda seed: 0.07)
+    assert "Not measured yet" in "\n".join(noise.render_resized(partial, spreads))

@@ -239,7 +239,7 @@ def test_current_frame_only_row_reads_one_frame_the_current_one():
 def test_memory_bank_holds_q_psi_entries_that_follow_training():
     policy, data, demos = build("memory")  # memory_entries='context', the default
     assert policy.model.history_encoder is None  # no g_phi in the faithful MemoryVLA bank
-    entries = policy.memory_entries(demos["images"], demos["proprio"], data.instruction_ids)
+    entries = tt.context_memory_entries(policy, demos["images"], demos["proprio"], data.instruction_ids)
     assert entries.shape == (len(demos["images"]), ivm.N_SPECIAL, policy.config.d_model)
     bank_before = data.memory[0].clone()
     torch.testing.assert_close(bank_before[3, 0], entries[0])  # row t = 3 holds steps 0, 1, 2
@@ -251,7 +251,7 @@ def test_memory_bank_holds_q_psi_entries_that_follow_training():
     gphi, data_g, _ = build("memory", memory_entries="history")
     assert data_g.memory[0].shape[-1] == gphi.config.history_dim and gphi.model.history_encoder is not None
     with pytest.raises(ValueError, match=r"memory_entries='intent/context'; accepted: a memory policy"):
-        build("intent")[0].memory_entries(demos["images"], demos["proprio"], data.instruction_ids)
+        tt.context_memory_entries(build("intent")[0], demos["images"], demos["proprio"], data.instruction_ids)
 
 
 def test_memory_bank_of_g_phi_tokens_matches_select_action():

@@ -109,6 +109,7 @@ class Side:
     seeds: int
     episodes: float
     spread: float | None = None
+    row: str = ""  # the row it stands for (ROWS), where one
 
     @property
     def mean(self) -> float:
@@ -209,7 +210,7 @@ def _side(sel, key, row: str, spreads: dict | None) -> Side:
         cells.setdefault(key(r), []).append(r["success_rate"])
     seeds = len({r["seed"] for r in sel})
     episodes = float(np.mean([r["n_episodes"] for r in sel])) if sel else 0.0
-    return Side(tuple(float(np.mean(v)) for v in cells.values()), seeds, episodes, spread)
+    return Side(tuple(float(np.mean(v)) for v in cells.values()), seeds, episodes, spread, row)
 
 
 def band_note(parts: tuple[float, float, float]) -> str:
