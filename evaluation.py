@@ -164,7 +164,8 @@ def run_episodes(policy: ivp.IntentVLAPolicy, task_id: str, seeds: list[int], mo
     The envs mark the windows for a learned policy (``closed_loop_windows``): on multi-goal
     and bimanual tasks the wait up to the policy's drift around the expert's pose
     (``toy_env.WAIT_ALIAS_RADIUS``), on multi-goal tasks only after the cue. Each episode reads
-    its history damaged by ``history_ablation`` (``history_transform``)."""
+    its history damaged by ``history_ablation`` (``history_transform``). It is one loop on
+    purpose: every metric is read at the same decision of the same batched step."""
     transform = history_transform(history_ablation)
     if not seeds:
         return []

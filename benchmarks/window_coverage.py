@@ -1,5 +1,5 @@
 """Which history windows can in principle recover the continuation, per task, at its
-benchmark cue lag (measured on expert episodes, no training).
+benchmark cue lag or at a given one (measured on expert episodes, no training).
 
 For every layout (seed) the expert runs once per intent (``toy_env.intent_options``), so the
 episodes of one layout hold every intent. A row is one step inside an ambiguity window; its
@@ -15,7 +15,7 @@ window row, 1 - 1/M-ish values mean no better than the frame. Rows before a tran
 has shown cannot be recovered by any rule (the cue is still to come); they count too, so
 "full" is below 1.00 there.
 
-    python benchmarks/window_coverage.py [--layouts 20] [--out docs/window_coverage.png]
+    python benchmarks/window_coverage.py [--layouts 20] [--cue-lag L] [--out docs/window_coverage.png]
 """
 from __future__ import annotations
 
@@ -136,6 +136,8 @@ def main(argv=None) -> None:
                              + " (none if left out)")
     parser.add_argument("--tasks", default="all", type=cli_checks.tasks_or_all,
                         help="comma-separated task names, or 'all'")
+    parser.add_argument("--cue-lag", type=cli_checks.cue_lag, default=0,
+                        help="the cue lag L of every task's episodes (0: each task's benchmark lag)")
     args = parser.parse_args(argv)
     tasks = args.tasks
     if args.out:
@@ -143,10 +145,10 @@ def main(argv=None) -> None:
     table, lags = {}, {}
     print(f"fraction of ambiguity-window rows whose continuation (info['destination']) the rule's "
           f"frames determine; {args.layouts} layouts x every intent, expert episodes at the "
-          f"benchmark cue lag L")
+          f"{'benchmark ' if not args.cue_lag else ''}cue lag L")
     print(f"{'task':24s} {'L':>3s} {'rows':>6s} " + " ".join(f"{r:>6s}" for r in RULES))
     for task_id in tasks:
-        lags[task_id] = toy_env.TASKS[task_id].benchmark_cue_lag
+        lags[task_id] = args.cue_lag or toy_env.TASKS[task_id].benchmark_cue_lag
         data = layout_episodes(task_id, args.layouts, lags[task_id])
         table[task_id] = coverage(data)
         print(f"{toy_env.TASKS[task_id].name:24s} {lags[task_id]:3d} {int(data['ambiguous'].sum()):6d} "
