@@ -472,14 +472,16 @@ def render_resized(records: list[dict], spreads: dict) -> list[str]:
             "| relation | seeds " + ", ".join(map(str, seeds_before)) + " | seeds " + ", ".join(map(str, seeds_after)) + " |",
             "|---|---|---|"]
     names = [f"{spec.ROWS[a.row].label} {op} {spec.ROWS[b.row].label}" for a, op, b in after.relations]
+    resolved = ("holds", "fails")
     moved_rel = 0
     for name, s0, s1 in zip(names, relation_states(before), relation_states(after)):
-        moved_rel += s0 == "within noise" and s1 != "within noise"
+        moved_rel += s0 == "within noise" and s1 in resolved
         out.append(f"| {name} | {s0} | {s1} |")
-    moved = word(before.line()).startswith("within noise") and not word(after.line()).startswith("within noise")
-    out += ["", f"Moved from within noise to resolved: {int(moved)} of 1 claim, {moved_rel} of "
-            f"{sum(s == 'within noise' for s in relation_states(before))} relations within noise at "
-            f"{len(seeds_before)} seeds.", ""]
+    open_before = word(before.line()).startswith("within noise")
+    moved = open_before and word(after.line()) in ("reproduces", "does NOT reproduce")
+    out += ["", f"Moved from within noise to resolved: {int(moved)} of {int(open_before)} claim within noise, "
+            f"{moved_rel} of {sum(s == 'within noise' for s in relation_states(before))} relations within noise, "
+            f"at {len(seeds_before)} seeds.", ""]
     return out
 
 

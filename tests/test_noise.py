@@ -68,10 +68,16 @@ def test_the_resized_table_counts_the_claims_and_relations_that_resolve():
     lines = noise.render_resized(recs, spreads)
     table = [line for line in lines if line.startswith("| ") and not line.startswith("| relation")]
     assert table[-1] == "| IntentVLA-mini (K = 16) > history fusion only, no intent token | within noise | holds |"
-    assert "Moved from within noise to resolved: 1 of 1 claim, 1 of 1 relations" in "\n".join(lines)
+    assert "Moved from within noise to resolved: 1 of 1 claim within noise, 1 of 1 relations within noise" in "\n".join(lines)
     # no gap: within noise on both
     level = "\n".join(noise.render_resized(components_records(noise.RESIZED_SEEDS, lambda seed: 0.0), spreads))
-    assert "Moved from within noise to resolved: 0 of 1 claim, 0 of 1 relations" in level
+    assert "Moved from within noise to resolved: 0 of 1 claim within noise, 0 of 1 relations within noise" in level
+    # resolved already on the suite's seeds (a 0.3 gap): nothing left to move
+    clear = "\n".join(noise.render_resized(components_records(noise.RESIZED_SEEDS, lambda seed: 0.3), spreads))
+    assert "Moved from within noise to resolved: 0 of 0 claim within noise, 0 of 0 relations within noise" in clear
+    # the means move with the seeds: seeds 13 and 14 close the gap, and the claim stays open
+    closing = components_records(noise.RESIZED_SEEDS, lambda seed: 0.07 if seed in spec.SUITE_SEEDS else -0.1)
+    assert "0 of 1 claim within noise" in "\n".join(noise.render_resized(closing, spreads))
     # the extra seeds not run yet
     partial = components_records(spec.SUITE_SEEDS, lambda seed: 0.07)
     assert "Not measured yet" in "\n".join(noise.render_resized(partial, spreads))
