@@ -73,8 +73,11 @@ def main(argv=None) -> None:
     parts = job_parts(seconds, records)
     jobs = [j for j in spec.jobs_to_run({t: spec.TABLES[t] for t in args.tables}, args.seeds) if j in parts]
     rest = {j: parts[j][0] - parts[j][1] - parts[j][2] for j in parts}
-    q_only = statistics.median(rest[j] for j in parts if not reads_g_phi(j.row))
-    both = statistics.median(rest[j] for j in parts if reads_g_phi(j.row))
+    # the split into stages from the suite's own seeds' jobs (extra seeds run for other checks
+    # may have run beside other work, and a median should not move with them)
+    pool = [j for j in parts if j.seed in spec.SUITE_SEEDS]
+    q_only = statistics.median(rest[j] for j in pool if not reads_g_phi(j.row))
+    both = statistics.median(rest[j] for j in pool if reads_g_phi(j.row))
     g_phi, q_psi = max(0.0, both - q_only), 0.8 * q_only  # q_psi: most of the rest of a row without g_phi
     before = sum(parts[j][0] for j in jobs)
     after, cost = 0.0, {}
