@@ -522,8 +522,9 @@ def committed_records() -> list[dict]:
 def test_committed_tables_render_from_the_committed_records():
     """tables.md is what the renderer makes of records.json (no number typed by hand)."""
     text = open(os.path.join(RESULTS, "tables.md")).read()
-    records = committed_records()
-    assert {r["seed"] for r in records}.isdisjoint(range(10)), "the suite runs on seeds nobody tuned on"
+    assert {r["seed"] for r in committed_records()}.isdisjoint(range(10)), "the suite runs on seeds nobody tuned on"
+    # the tables render the suite's seeds (seeds beyond them serve other checks: docs/noise.md)
+    records = [r for r in committed_records() if r["seed"] in pt.SUITE_SEEDS]
     spreads = pt.training_spreads(records)  # every row's seed spread, over all its records (as rendered)
     for name, table in pt.TABLES.items():
         recs = pt.table_records(records, table)[0]
