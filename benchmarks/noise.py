@@ -467,8 +467,10 @@ def render_resized(records: list[dict], spreads: dict) -> list[str]:
         return out + [f"Not measured yet: the records hold {RESIZED_TABLE} on seeds "
                       f"{', '.join(map(str, seeds_after)) or 'none'}.", ""]
     word = lambda line: line.split("**")[1]  # noqa: E731
-    out += [f"- seeds {', '.join(map(str, seeds_before))}: {before.line()}",
-            f"- seeds {', '.join(map(str, seeds_after))}: {after.line()}", "",
+    def bare(claim):  # the claim line without its list dash
+        return claim.line().removeprefix("- ")
+    out += [f"- seeds {', '.join(map(str, seeds_before))}: {bare(before)}",
+            f"- seeds {', '.join(map(str, seeds_after))}: {bare(after)}", "",
             "| relation | seeds " + ", ".join(map(str, seeds_before)) + " | seeds " + ", ".join(map(str, seeds_after)) + " |",
             "|---|---|---|"]
     names = [f"{spec.ROWS[a.row].label} {op} {spec.ROWS[b.row].label}" for a, op, b in after.relations]
