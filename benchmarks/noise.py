@@ -242,6 +242,11 @@ def claim_list(records: list[dict], spreads: dict) -> list[tuple[str, object]]:
     return out
 
 
+def verdict_word(line: str) -> str:
+    """The verdict of a claim line (the words in bold: reproduces, within noise, ...)."""
+    return line.split("**")[1]
+
+
 def fmt(x, d: int = 2) -> str:
     return "-" if x is None or x != x else f"{x:.{d}f}"
 
@@ -428,9 +433,8 @@ def render_sizes(records: list[dict], spreads: dict) -> list[str]:
         moved = 0
         for name, claim in claims:
             before, after = claim.line(), stats.resized(claim, chosen, SET_EPISODES).line()
-            word = lambda line: line.split("**")[1]  # noqa: E731
-            moved += word(before) != word(after)
-            out.append(f"- {name}: {claim.words}: **{word(before)}** at {seeds_now} seeds -> **{word(after)}**")
+            moved += verdict_word(before) != verdict_word(after)
+            out.append(f"- {name}: {claim.words}: **{verdict_word(before)}** at {seeds_now} seeds -> **{verdict_word(after)}**")
         out += ["", f"{moved} of {len(claims)} claims would change verdict."]
     return out
 
@@ -466,7 +470,6 @@ def render_resized(records: list[dict], spreads: dict) -> list[str]:
     if before is None or seeds_after != sorted(RESIZED_SEEDS):
         return out + [f"Not measured yet: the records hold {RESIZED_TABLE} on seeds "
                       f"{', '.join(map(str, seeds_after)) or 'none'}.", ""]
-    word = lambda line: line.split("**")[1]  # noqa: E731
     def bare(claim):  # the claim line without its list dash
         return claim.line().removeprefix("- ")
     out += [f"- seeds {', '.join(map(str, seeds_before))}: {bare(before)}",
@@ -479,8 +482,8 @@ def render_resized(records: list[dict], spreads: dict) -> list[str]:
     for name, s0, s1 in zip(names, relation_states(before), relation_states(after)):
         moved_rel += s0 == "within noise" and s1 in resolved
         out.append(f"| {name} | {s0} | {s1} |")
-    open_before = word(before.line()).startswith("within noise")
-    moved = open_before and word(after.line()) in ("reproduces", "does NOT reproduce")
+    open_before = verdict_word(before.line()).startswith("within noise")
+    moved = open_before and verdict_word(after.line()) in ("reproduces", "does NOT reproduce")
     out += ["", f"Moved from within noise to resolved: {int(moved)} of {int(open_before)} claim within noise, "
             f"{moved_rel} of {sum(s == 'within noise' for s in relation_states(before))} relations within noise, "
             f"at {len(seeds_before)} seeds.", ""]
