@@ -1,15 +1,7 @@
 """IntentVLA-mini: the network of the paper (Sec. 3), scaled down to train on a CPU.
 
-A newcomer's path: one training batch, from the demos to the loss
-    toy_env.collect_demos        expert episodes of a task -> a ``Demos`` table (one row per step)
-    train_toy.DemoBatches.sample  rows -> a batch: o_t, proprio, the target chunk tau_t, the
-                                 window h_t^K (``history_indices``) as cached per-frame tokens
-    IntentVLAPolicy.compute_loss the public boundary (intentvla_policy.py): checks the batch,
-                                 normalises proprio and actions, draws the flow noise eps and time s
-    IntentVLA.encode_context     C_t = [F'_t ; e_t] (Eq. 7) from q_psi, g_phi, the projection
-                                 and the gated fusion
-    IntentVLA.forward            X_s = (1 - s) eps + s tau through the DiT head V_theta
-    flow_matching_loss           L_flow = || V_theta(X_s, s | C_t) - (tau - eps) ||^2 (Eq. 8)
+A newcomer's path through one training batch, from the demos to L_flow, is README.md's
+"Following one batch"; each of its steps names a function here or in the policy.
 
 What lives here, in the paper's order
     ``IntentVLAConfig``    every size and switch (plain fields, JSON round-trip)
@@ -19,7 +11,8 @@ What lives here, in the paper's order
     q_psi(o_t, l) -> F_t   ``CurrentContextEncoder`` (the Qwen3-VL 4B stand-in)
     g_phi(h_t^K) -> U_t    ``VGGTMiniEncoder`` / ``CNNHistoryEncoder`` (the VGGT-1B stand-in)
     encoder hooks          ``CONTEXT_ENCODER_REGISTRY``, ``HISTORY_ENCODER_REGISTRY``: q_psi and
-                           g_phi by name, so full-size backbones plug in (protocols beside them)
+                           g_phi by name, so full-size backbones plug in (protocols beside them;
+                           ``check_encoders`` holds a plugged one to them)
     U~_t, e_t              ``HistoryProjection``  (Eqs. 4-5)
     F'_t                   ``GatedCrossAttentionFusion``  (Eq. 6)
     memory baseline        ``MemoryBank``, ``GatedMemoryReader`` (MemoryVLA-style)
@@ -37,14 +30,9 @@ What does not live here
     registries when it is imported (docs/backbones.md). Why each default is what
     it is: ``docs/design_notes.md``. This file imports nothing of the project.
 
-Where the toy departs from the paper (each is said again beside its code)
-    * No pretrained VLM: q_psi is a small conv stem + transformer layers, taught where things
-      are by a short geometry pretraining, then trained with the policy as the paper trains
-      its VLM.
-    * No pretrained VGGT: g_phi has VGGT's token layout (1 camera + 4 register tokens per
-      frame), is pretrained on toy geometry (no intent labels) and frozen, as the paper freezes
-      VGGT; its per-frame stage is split from its cross-frame stage, so that a frozen encoder
-      runs once per dataset frame.
+Where the toy departs from the paper: no pretrained VLM or VGGT (q_psi and g_phi are small
+stand-ins pretrained on toy geometry, g_phi frozen and split into a per-frame and a cross-frame
+stage); each departure is said beside its code and in docs/model.md.
 
 Conventions
     Flow time s follows GR00T: s = 1 is the data end, s = 0 the noise end. The network sees
@@ -714,8 +702,8 @@ class CNNHistoryEncoder(HistoryEncoder):
 #         dataset frame (cached); needed by the memory variant and the geometry pretraining.
 #         Without it (e.g. VGGT, whose global attention makes every frame's tokens depend on the
 #         whole window) the encoder runs on the window's frames for every sample.
-# A policy runs both once on a dummy input when it is built (``intentvla_policy.check_encoders``),
-# so that a wrong width or token count fails there with a message naming expected and got.
+# A policy runs both once on a dummy input when it is built (``check_encoders``, after the
+# registries), so that a wrong width or token count fails there naming expected and got.
 CONTEXT_ENCODER_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
 HISTORY_ENCODER_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
 
@@ -755,6 +743,46 @@ def build_history_encoder(cfg: IntentVLAConfig) -> nn.Module:
 def is_per_frame(encoder: nn.Module) -> bool:
     """True if g_phi has the per-frame split (encode_frames, mix) that caching relies on."""
     return callable(getattr(encoder, "encode_frames", None)) and callable(getattr(encoder, "mix", None))
+
+
+@torch.no_grad()
+def check_encoders(net: nn.Module, text_ids: Tensor) -> None:
+    """Run q_psi and g_phi once on a dummy input of batch 1 and check what they give against what
+    the rest of the network was built for (d_model; 5 tokens of width history_dim per frame), so
+    that a plugged encoder of the wrong size fails when the policy is built, naming expected and
+    got. ``text_ids`` (1, T): the default instruction, tokenised."""
+    cfg, dev = net.config, text_ids.device
+    s, k_raw = cfg.image_size, cfg.variant_window().n_frames if cfg.variant in RAW_VARIANTS else 0
+    extra = torch.zeros(1, k_raw, 3, s, s, device=dev) if k_raw else None
+    out = net.context_encoder(torch.zeros(1, 3, s, s, device=dev), text_ids,
+                              torch.zeros(1, cfg.proprio_dim, device=dev), extra)
+    feats, mask = out if isinstance(out, tuple) and len(out) == 2 else (out, None)
+    got = tuple(feats.shape) if isinstance(feats, Tensor) else type(out).__name__
+    if not isinstance(feats, Tensor) or feats.dim() != 3 or got[0] != 1 or got[2] != cfg.d_model:
+        raise ValueError(f"context encoder {cfg.context_encoder!r}: F_t has shape {got}; "
+                         f"expected (1, N, d_model = {cfg.d_model}) and a padding mask or None "
+                         "(set d_model to its width, or make it project to d_model)")
+    if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool
+                             or tuple(mask.shape) != got[:2]):
+        shown = f"{tuple(mask.shape)} {mask.dtype}" if isinstance(mask, Tensor) else type(mask).__name__
+        raise ValueError(f"context encoder {cfg.context_encoder!r}: its padding mask is {shown}; "
+                         f"expected a bool tensor {got[:2]} (True = padding) or None")
+    enc = net.history_encoder
+    if enc is None:
+        return
+    k = cfg.encoder_window().n_frames
+    want = (1, N_SPECIAL * k, cfg.history_dim)
+    u = enc(torch.zeros(1, k, 3, s, s, device=dev))
+    got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+    if got != want:
+        raise ValueError(f"history encoder {cfg.history_encoder!r}: U_t has shape {got} for K = {k} "
+                         f"frames; expected (1, 5K, history_dim) = {want} (1 camera + 4 register "
+                         "tokens per frame)")
+    if is_per_frame(enc):
+        got = tuple(enc.encode_frames(torch.zeros(k, 3, s, s, device=dev)).shape)
+        if got != (k, N_SPECIAL, cfg.history_dim):
+            raise ValueError(f"history encoder {cfg.history_encoder!r}: encode_frames gives {got} for "
+                             f"{k} frames; expected {(k, N_SPECIAL, cfg.history_dim)}")
 
 
 def _toy(cls, field: str, with_tokenizer: bool):

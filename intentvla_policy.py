@@ -1,18 +1,15 @@
-"""IntentVLA-mini's policy: the LeRobot-style wrapper a user calls, over the network of
+"""IntentVLA-mini's policy: the LeRobot-style wrapper a user calls over the network of
 ``intentvla_mini.py`` (as LeRobot's ``ACTPolicy`` wraps ``ACT``).
 
-What lives here: the boundary (``prepare_images``, ``check_finite``, ``check_encoders``: every
-input checked once, with an error naming the value and what is accepted); ``IntentVLAPolicy``
-(tokenizer, normalisation of proprio and actions, ``compute_loss`` / ``generate_chunks``, the
-rollout API ``reset`` / ``select_action`` / ``sample_chunks``, and ``save_pretrained`` /
-``from_pretrained``: config.json, normalization.json, model.pt, each written atomically and
-loaded without unpickling code); ``Rollout``, the state of one closed-loop episode, so that
-``select_actions`` steps many episodes in one forward pass.
-
-What does not live here: the network and its config (``intentvla_mini.py``); the tasks and
-their instructions (``toy_env.py``); what training computes from demos with a policy (the
-normalisation statistics, cached g_phi tokens, q_psi bank entries: ``train_toy.py``); the
-history ablations (``evaluation.py``, through a rollout's ``history_transform``).
+What lives here: the boundary (``prepare_images``, ``check_finite``, and the network's
+``check_encoders`` when a policy is built: each input checked once, with an error naming the value and what is accepted); ``IntentVLAPolicy``
+(tokenizer, normalisation, ``compute_loss`` / ``generate_chunks``, the rollout API ``reset`` /
+``select_action`` / ``sample_chunks``, ``save_pretrained`` / ``from_pretrained``: JSON files
+and a plain state dict, written atomically, loaded without unpickling code); ``Rollout``, one
+closed-loop episode's state, so that ``select_actions`` steps many episodes in one pass.
+What does not: the network and its config (``intentvla_mini.py``), the tasks' instructions
+(``toy_env.py``), what training computes once from demos (``train_toy.py``), the history
+ablations (``evaluation.py``, through a rollout's ``history_transform``).
 """
 from __future__ import annotations
 
@@ -27,9 +24,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from intentvla_mini import (HISTORY_VARIANTS, N_SPECIAL, RAW_VARIANTS, IntentVLA, IntentVLAConfig, MemoryBank,
-                            WordTokenizer, bad_value, is_per_frame, sample_flow_time)
-from run_utils import atomic_write, check_zip, read_json
+from intentvla_mini import (HISTORY_VARIANTS, N_SPECIAL, IntentVLA, IntentVLAConfig, MemoryBank, WordTokenizer,
+                            bad_value, check_encoders, is_per_frame, sample_flow_time)
+from run_utils import atomic_write, load_tensors, read_json
 
 Tensor = torch.Tensor
 
@@ -74,46 +71,6 @@ def check_finite(x, name: str, shape: tuple, bound: float | None = None) -> Tens
         raise ValueError(f"{name}: values up to {float(t.abs().max()):.4g}; accepted: finite values within "
                          f"+-{bound:g} (env units: check the units)")
     return t
-
-
-@torch.no_grad()
-def check_encoders(net: "IntentVLA", text_ids: Tensor) -> None:
-    """Run q_psi and g_phi once on a dummy input of batch 1 and check what they give against what
-    the rest of the network was built for (d_model; 5 tokens of width history_dim per frame), so
-    that a plugged encoder of the wrong size fails when the policy is built, naming expected and
-    got. ``text_ids`` (1, T): the default instruction, tokenised."""
-    cfg, dev = net.config, text_ids.device
-    s, k_raw = cfg.image_size, cfg.variant_window().n_frames if cfg.variant in RAW_VARIANTS else 0
-    extra = torch.zeros(1, k_raw, 3, s, s, device=dev) if k_raw else None
-    out = net.context_encoder(torch.zeros(1, 3, s, s, device=dev), text_ids,
-                              torch.zeros(1, cfg.proprio_dim, device=dev), extra)
-    feats, mask = out if isinstance(out, tuple) and len(out) == 2 else (out, None)
-    got = tuple(feats.shape) if isinstance(feats, Tensor) else type(out).__name__
-    if not isinstance(feats, Tensor) or feats.dim() != 3 or got[0] != 1 or got[2] != cfg.d_model:
-        raise ValueError(f"context encoder {cfg.context_encoder!r}: F_t has shape {got}; "
-                         f"expected (1, N, d_model = {cfg.d_model}) and a padding mask or None "
-                         "(set d_model to its width, or make it project to d_model)")
-    if mask is not None and (not isinstance(mask, Tensor) or mask.dtype != torch.bool
-                             or tuple(mask.shape) != got[:2]):
-        shown = f"{tuple(mask.shape)} {mask.dtype}" if isinstance(mask, Tensor) else type(mask).__name__
-        raise ValueError(f"context encoder {cfg.context_encoder!r}: its padding mask is {shown}; "
-                         f"expected a bool tensor {got[:2]} (True = padding) or None")
-    enc = net.history_encoder
-    if enc is None:
-        return
-    k = cfg.encoder_window().n_frames
-    want = (1, N_SPECIAL * k, cfg.history_dim)
-    u = enc(torch.zeros(1, k, 3, s, s, device=dev))
-    got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
-    if got != want:
-        raise ValueError(f"history encoder {cfg.history_encoder!r}: U_t has shape {got} for K = {k} "
-                         f"frames; expected (1, 5K, history_dim) = {want} (1 camera + 4 register "
-                         "tokens per frame)")
-    if is_per_frame(enc):
-        got = tuple(enc.encode_frames(torch.zeros(k, 3, s, s, device=dev)).shape)
-        if got != (k, N_SPECIAL, cfg.history_dim):
-            raise ValueError(f"history encoder {cfg.history_encoder!r}: encode_frames gives {got} for "
-                             f"{k} frames; expected {(k, N_SPECIAL, cfg.history_dim)}")
 
 
 @dataclasses.dataclass
@@ -315,10 +272,10 @@ class IntentVLAPolicy(nn.Module):
         """L_flow on one user batch; flow_noise / flow_time are drawn here unless the caller
         drew them (``draw_flow``, e.g. once for all data-parallel ranks)."""
         with self.autocast():
-            return self._loss(batch)
+            inputs = self.model_batch(batch)
+            return self._loss(batch, inputs)
 
-    def _loss(self, batch: dict) -> Tensor:
-        inputs = self.model_batch(batch)
+    def _loss(self, batch: dict, inputs: dict) -> Tensor:
         if "actions" not in inputs:
             raise ValueError("compute_loss needs batch['actions'] (B, H, d_a), the target chunks")
         rows = len(inputs["actions"]) * self.config.flow_repeats
@@ -389,6 +346,11 @@ class IntentVLAPolicy(nn.Module):
             frame["tokens"] = tokens[i]
         return frames
 
+    def _inference_batches(self, frames: list[dict], rollouts: list["Rollout"]) -> dict:
+        """One batch, a row per rollout (``_inference_batch``), for one forward pass."""
+        parts = [self._inference_batch(f, r) for f, r in zip(frames, rollouts)]
+        return {k: torch.cat([b[k] for b in parts]) for k in parts[0]}
+
     def _inference_batch(self, frame: dict, rollout: "Rollout") -> dict:
         """A batch of one for the rollout's current step t from its buffer plus ``frame``."""
         t, cfg = rollout.t, self.config
@@ -438,9 +400,8 @@ class IntentVLAPolicy(nn.Module):
         frames = self._observe(observations)
         planning = [i for i, r in enumerate(rollouts) if not r.queue]
         if planning:
-            parts = [self._inference_batch(frames[i], rollouts[i]) for i in planning]
-            batch = {k: torch.cat([b[k] for b in parts]) for k in parts[0]}
-            chunks = self.generate_chunks(batch, 1)[:, 0].cpu().numpy()
+            chunks = self.generate_chunks(self._inference_batches([frames[i] for i in planning],
+                                                                  [rollouts[i] for i in planning]), 1)[:, 0].cpu().numpy()
             for i, chunk in zip(planning, chunks):
                 rollouts[i].last_chunk = chunk
                 rollouts[i].queue.extend(chunk[: self.config.n_action_steps])
@@ -459,9 +420,7 @@ class IntentVLAPolicy(nn.Module):
     @torch.no_grad()
     def sample_chunks_batch(self, observations: list, rollouts: list, n: int) -> np.ndarray:
         """``sample_chunks`` for several episodes in one call: (episodes, n, H, d_a)."""
-        frames = self._observe(observations)
-        parts = [self._inference_batch(f, r) for f, r in zip(frames, rollouts)]
-        batch = {k: torch.cat([b[k] for b in parts]) for k in parts[0]}
+        batch = self._inference_batches(self._observe(observations), rollouts)
         return self.generate_chunks(batch, n).cpu().numpy().astype(np.float32)
 
     # ------------------------------------------------------------------ checkpoints
@@ -496,12 +455,7 @@ class IntentVLAPolicy(nn.Module):
             policy.set_normalization(read_json(paths[NORM_FILE]))
         except ValueError as err:
             raise ValueError(f"{paths[NORM_FILE]}: {err}") from err
-        check_zip(paths[WEIGHTS_FILE])
-        try:
-            state = torch.load(paths[WEIGHTS_FILE], map_location="cpu", weights_only=True)
-        except Exception as err:  # truncated zip, foreign pickle, ...: all mean "not our weights"
-            raise ValueError(f"{paths[WEIGHTS_FILE]}: not a readable weights file "
-                             f"({type(err).__name__}: {err})") from err
+        state = load_tensors(paths[WEIGHTS_FILE], "weights file")
         if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
             raise ValueError(f"{paths[WEIGHTS_FILE]}: not a state dict of tensors")
         broken = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]

@@ -1,10 +1,11 @@
 """Plumbing shared by the project's modules, kept apart from the algorithm.
 
 What lives here: ``atomic_write`` (a crash or Ctrl-C never leaves a half-written file; the
-file gets the user's umask; a killed writer's temporary file is removed by the next write), ``write_json`` / ``read_json`` (NaN written as null, a broken file
-named in the error), ``check_zip`` (a damaged checkpoint is refused), ``check_writable`` and
-``RunLock`` (one run per folder, checked before any work), ``seed_everything``,
-``ProgressBar``, and ``code_hash`` (which code made a number).
+file gets the user's umask; a killed writer's temporary file is removed by the next write),
+``write_json`` / ``read_json`` (NaN written as null, a broken file named in the error),
+``check_zip`` and ``load_tensors`` (a damaged checkpoint is refused, and none unpickles code),
+``check_writable`` and ``RunLock`` (one run per folder, checked before any work),
+``seed_everything``, ``ProgressBar``, and ``code_hash`` (which code made a number).
 What does not: what goes into the files (checkpoints: ``train_toy.py``; weights and configs:
 ``IntentVLAPolicy.save_pretrained``; results: ``train_toy.run``). This module imports no
 other module of the project.
@@ -84,6 +85,17 @@ def check_zip(path: str) -> None:
     if bad is not None:
         raise ValueError(f"{path}: damaged: the stored checksum (CRC-32) of {bad} does not match its "
                          "bytes; accepted: an intact file (copy it again, or retrain)")
+
+
+def load_tensors(path: str, what: str):
+    """``torch.load`` without unpickling code (weights_only=True), after ``check_zip``; a file
+    that is damaged or not torch's raises ValueError saying it is not a readable ``what``."""
+    import torch
+    check_zip(path)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated zip, foreign pickle, ...: all mean "not ours"
+        raise ValueError(f"{path}: not a readable {what} ({type(err).__name__}: {err})") from err
 
 
 def _probe_write(path: str, write: Callable) -> None:

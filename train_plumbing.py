@@ -19,7 +19,7 @@ import threading
 import torch
 import torch.distributed as dist
 
-from run_utils import atomic_write, check_zip, read_json, write_json
+from run_utils import atomic_write, load_tensors, read_json, write_json
 
 RUN_FILE = "run.json"  # a run folder's settings, and whether the run finished
 
@@ -83,11 +83,7 @@ class TrainingDiverged(ValueError):
 def load_checkpoint(path: str) -> dict:
     """Read a training checkpoint without unpickling code (weights_only=True); a damaged file
     (zip checksums) is refused."""
-    check_zip(path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated zip, foreign pickle: all mean "not our checkpoint"
-        raise ValueError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
+    ckpt = load_tensors(path, "checkpoint")
     if not isinstance(ckpt, dict) or not {"model", "optim", "step"} <= set(ckpt):
         raise ValueError(f"{path}: not a train_toy checkpoint (keys model, optim, step)")
     return ckpt
