@@ -60,6 +60,7 @@ HISTORY_VARIANTS = ("intent", "oracle")  # read h_t^K through g_phi and the gate
 TOY_HISTORY_ENCODERS = ("vggt_mini", "cnn")  # every registered name: HISTORY_ENCODER_REGISTRY
 AUTOCAST_DTYPES = ("none", "bf16")
 WINDOW_RULES = ("last", "uniform", "stride", "current")
+INTENT_POOLS = ("mean", "attention")  # Pool of e_t = W_e Pool(U_t) (Eq. 5)
 MEMORY_ENTRIES = ("context", "history")  # what a memory bank entry is: q_psi's tokens / frozen g_phi's
 N_SPECIAL = 5  # tokens kept per history frame: 1 camera + 4 registers (as IntentVLA keeps from VGGT)
 N_REGISTERS = N_SPECIAL - 1
@@ -144,6 +145,14 @@ class IntentVLAConfig:
     """Freeze g_phi after its geometry pretraining, as the paper freezes VGGT."""
     use_intent_token: bool = True
     """Append e_t to the context (False: the 'fusion only' ablation)."""
+    intent_pool: str = "mean"
+    """Pool of e_t = W_e Pool(U_t), which the paper does not fix: mean over the 5K tokens, or
+    attention (a learned score per token, softmax over the window), which can keep one
+    frame's transient cue that a mean over 5K tokens dilutes."""
+    history_frame_age: bool = False
+    """Add each window frame's age (steps before t) to its tokens of U~_t, so that the fusion's
+    keys say how far back a frame lies (a departure: Eq. 4 has no such term; the memory
+    baseline's keys carry TE(age)). False: U~_t as in Eq. 4."""
     gate_init: float = 0.0
     """Initial alpha of the fusion gate: sigma(0) = 0.5, the history path starts half open."""
     # --- raw-history baselines
@@ -194,7 +203,7 @@ class IntentVLAConfig:
             if f.type == "bool" and not isinstance(value, bool):
                 raise bad_value(f.name, value, "True or False")
         choices = {"variant": VARIANTS, "history_window": WINDOW_RULES, "autocast_dtype": AUTOCAST_DTYPES,
-                   "memory_entries": MEMORY_ENTRIES,
+                   "memory_entries": MEMORY_ENTRIES, "intent_pool": INTENT_POOLS,
                    "context_encoder": CONTEXT_ENCODER_REGISTRY, "history_encoder": HISTORY_ENCODER_REGISTRY}
         for name, accepted in choices.items():
             if getattr(self, name) not in accepted:
@@ -805,15 +814,30 @@ register_history_encoder("cnn", _toy(CNNHistoryEncoder, "history_encoder_kwargs"
 class HistoryProjection(nn.Module):
     """U~_t = LN(W_h U_t),  e_t = W_e Pool(U_t)  (paper Eq. 4-5).
 
-    Pool is the mean over the 5K history tokens (the paper does not fix it). Returns
-    U~_t (B, 5K, d) and e_t as one token (B, 1, d), the reshape of Eq. 7."""
+    Pool (config.intent_pool; the paper does not fix it): the mean over the 5K history tokens,
+    or attention pooling, Pool(U) = sum_i softmax_i(w . U_i) U_i. With ``ages`` (K,), the steps
+    before t of the window's frames (config.history_frame_age, a departure from Eq. 4), each
+    frame's 5 tokens get W_a TE(age) added: U~_t = LN(W_h U_t) + W_a TE(age). Returns U~_t
+    (B, 5K, d) and e_t as one token (B, 1, d), the reshape of Eq. 7."""
 
-    def __init__(self, d_h: int, d: int):
+    def __init__(self, d_h: int, d: int, pool: str = "mean", ages: Tensor | None = None):
         super().__init__()
         self.W_h, self.norm, self.W_e = nn.Linear(d_h, d), nn.LayerNorm(d), nn.Linear(d_h, d)
+        # Built only when switched on and on a forked RNG, so that every other weight starts
+        # the same with and without them (a paired comparison on one seed).
+        with torch.random.fork_rng(devices=[]):
+            self.score = nn.Linear(d_h, 1) if pool == "attention" else None
+            self.W_a = nn.Linear(d, d) if ages is not None else None
+        if ages is not None:
+            age_code = sinusoidal_embedding(ages.float(), d).repeat_interleave(N_SPECIAL, 0)
+            self.register_buffer("age_code", age_code, persistent=False)  # (5K, d), fixed by the window
 
     def forward(self, u: Tensor) -> tuple[Tensor, Tensor]:
-        return self.norm(self.W_h(u)), self.W_e(u.mean(1))[:, None]
+        u_tilde = self.norm(self.W_h(u))
+        if self.W_a is not None:
+            u_tilde = u_tilde + self.W_a(self.age_code)
+        pooled = u.mean(1) if self.score is None else (torch.softmax(self.score(u), 1) * u).sum(1)
+        return u_tilde, self.W_e(pooled)[:, None]
 
 
 class GatedCrossAttentionFusion(nn.Module):
@@ -1070,7 +1094,8 @@ class IntentVLA(nn.Module):
             raise bad_value("history_encoder", cfg.history_encoder, "one with per-frame tokens "
                             "(encode_frames, mix) for the memory variant, whose bank holds them")
         if cfg.variant in HISTORY_VARIANTS:
-            self.history_projection = HistoryProjection(cfg.history_dim, cfg.d_model)
+            ages = torch.as_tensor(-window.offsets()) if cfg.history_frame_age else None
+            self.history_projection = HistoryProjection(cfg.history_dim, cfg.d_model, cfg.intent_pool, ages)
             self.fusion = GatedCrossAttentionFusion(cfg.d_model, cfg.n_heads, cfg.gate_init)
         if cfg.variant == "memory":
             self.memory_reader = GatedMemoryReader(cfg.memory_entry_dim(), cfg.d_model, cfg.n_heads)

@@ -289,12 +289,23 @@ def code_version() -> str:
     return code_hash([m.__file__ for m, _ in parts], [name for _, skip in parts for name in skip])
 
 
+# Model fields added after runs and records were made, with the value every earlier run had:
+# while a field holds it, it is left out of the settings and keys, so those runs still count.
+FIELDS_ADDED_LATER = {"intent_pool": "mean", "history_frame_age": False}
+
+
+def model_settings(config: ivm.IntentVLAConfig) -> dict:
+    """A model config as JSON values, less the fields added later that hold their old value."""
+    return {k: v for k, v in config.to_dict().items()
+            if not (k in FIELDS_ADDED_LATER and v == FIELDS_ADDED_LATER[k])}
+
+
 def training_fields(cfg: TrainConfig) -> dict:
     """The settings a checkpoint depends on (a resume must use the same ones), as JSON values."""
     skip = {"resume", "eval_only", "out", "threads", "figures", "eval_episodes",
             "history_ablation", "model_samples", "stage_cache"}
     fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
-    fields["model"] = {k: v for k, v in fields["model"].items() if k not in ("variant", "device")}
+    fields["model"] = {k: v for k, v in model_settings(cfg.model).items() if k not in ("variant", "device")}
     return json.loads(json.dumps(fields))
 
 
@@ -640,11 +651,12 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
 _PRETRAINED_CONTEXT: dict[str, tuple[dict, float, str]] = {}
 # Model fields that choose how a row reads the past, not what a pretraining computes: left out of
 # the pretrainings' stage keys so that rows share them (their initial weights are in the key).
-READER_FIELDS = ("variant", "n_action_steps", "raw_k", "raw_span", "memory_entries", "use_intent_token")
+READER_FIELDS = ("variant", "n_action_steps", "raw_k", "raw_span", "memory_entries", "use_intent_token",
+                 "intent_pool", "history_frame_age")
 
 
 def _pretraining_settings(config: ivm.IntentVLAConfig, *steps, leave_out=()) -> list:
-    fields = {k: v for k, v in config.to_dict().items() if k not in READER_FIELDS
+    fields = {k: v for k, v in model_settings(config).items() if k not in READER_FIELDS
               and not any(k.startswith(p) for p in leave_out)}
     return [*steps, fields]
 
