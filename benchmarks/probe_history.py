@@ -13,7 +13,7 @@ A probe near 1 on the pixels and near chance on U_t says the cue is in the windo
 encoder drops it; near 1 on U_t says the code holds the cue, and the policy's own stages say
 whether it reaches the action:
 
-    e_t                           the history-evidence token W_e mean(U_t) (Eq. 5), a probe
+    e_t                           the history-evidence token W_e Pool(U_t) (Eq. 5), a probe
     fusion's addition             sigma(alpha) MHA(LN(F_t), U~_t, U~_t) of Eq. 6, pooled over
                                   the context tokens, a probe
     chunk toward the intent       the share of sampled chunks (8 per decision) whose mean

@@ -90,6 +90,8 @@ def build(variant, demos=None, **kw):
     (dict(history_window="uniform", history_k=20, history_span=16), r"history_k=20; accepted: <= history_span"),
     (dict(variant="memory", memory_entries="history", freeze_history_encoder=False), r"freeze_history_encoder=False"),
     (dict(variant="memory", memory_entries="vlm"), r"memory_entries=.vlm.; accepted: \(.context., .history.\)"),
+    (dict(intent_pool="max"), r"intent_pool='max'; accepted: \('mean', 'attention'\)"),
+    (dict(history_frame_age=1), r"history_frame_age=1; accepted: True or False"),
 ])
 def test_config_rejects_bad_values(kw, pattern):
     with pytest.raises(ValueError, match=pattern):
@@ -190,6 +192,7 @@ def test_shapes_every_variant(variant):
     (dict(history_window="uniform", history_k=2, history_span=4), 15),
     (dict(history_include_current=True, history_encoder="cnn"), 15),
     (dict(freeze_history_encoder=False), 15),  # jointly trained: fed raw window frames
+    (dict(intent_pool="attention", history_frame_age=True), 15),
 ])
 def test_intent_ablations_run(kw, n_ctx):
     policy, data, demos = build("intent", **kw)
@@ -273,6 +276,42 @@ def test_gate_closed_gives_exactly_f():
     with torch.no_grad():
         fusion.alpha.fill_(-math.inf)  # sigma(alpha) = 0
     assert torch.equal(fusion(feats, u), feats)
+
+
+def test_history_projection_pools_and_ages():
+    """Eq. 4-5 with the two switches the paper leaves open: attention pooling puts e_t on the
+    token its score picks, and the age term tells apart frames that g_phi encoded alike."""
+    torch.manual_seed(0)
+    u = torch.zeros(2, 3 * ivm.N_SPECIAL, 8)
+    u[:, 4] = 5.0  # one token of the window carries a cue
+    mean = ivm.HistoryProjection(8, 16)
+    u_tilde, e = mean(u)
+    assert u_tilde.shape == (2, 15, 16) and e.shape == (2, 1, 16)
+    assert torch.allclose(e[:, 0], mean.W_e(u.mean(1)))
+    attention = ivm.HistoryProjection(8, 16, pool="attention")
+    with torch.no_grad():
+        attention.score.weight.fill_(10.0)  # scores the cue token far above the rest
+    assert torch.allclose(attention(u)[1][:, 0], attention.W_e(u[:, 4]), atol=1e-4)
+    aged = ivm.HistoryProjection(8, 16, ages=torch.tensor([3, 2, 1]))
+    frames = aged(torch.zeros(1, 15, 8))[0].view(3, ivm.N_SPECIAL, 16)
+    assert torch.equal(frames[0, 0], frames[0, 4]) and not torch.allclose(frames[0], frames[1])
+    assert torch.allclose(mean(torch.zeros(1, 15, 8))[0][0, 0], mean(torch.zeros(1, 15, 8))[0][0, 14])
+
+
+def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_were():
+    """A field added after records were made changes nothing while it holds its old value:
+    the same initial weights (its modules are built on a forked RNG), the same settings."""
+    torch.manual_seed(0)
+    plain = ivp.IntentVLAPolicy(tiny()).state_dict()
+    torch.manual_seed(0)
+    switched = ivp.IntentVLAPolicy(tiny(intent_pool="attention", history_frame_age=True)).state_dict()
+    assert set(switched) - set(plain) and all(torch.equal(plain[k], switched[k]) for k in plain)
+    cfg = tt.TrainConfig()
+    assert not set(tt.FIELDS_ADDED_LATER) & set(tt.training_fields(cfg)["model"])
+    on = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, intent_pool="attention"))
+    assert tt.training_fields(on)["model"]["intent_pool"] == "attention"
+    assert set(tt.FIELDS_ADDED_LATER) <= {f.name for f in dataclasses.fields(ivm.IntentVLAConfig)}
+    assert all(getattr(ivm.IntentVLAConfig(), k) == v for k, v in tt.FIELDS_ADDED_LATER.items())
 
 
 def test_flow_loss_matches_hand_computation():
