@@ -817,15 +817,21 @@ class HistoryProjection(nn.Module):
     Pool (config.intent_pool; the paper does not fix it): the mean over the 5K history tokens,
     or attention pooling, Pool(U) = sum_i softmax_i(w . U_i) U_i. With ``ages`` (K,), the steps
     before t of the window's frames (config.history_frame_age, a departure from Eq. 4), each
-    frame's 5 tokens get W_a TE(age) added: U~_t = LN(W_h U_t) + W_a TE(age). Returns U~_t
+    frame's 5 tokens get W_a TE(age) added: U~_t = LN(W_h U_t) + W_a TE(age). The ages are the
+    window's nominal offsets, also for the copies of the first frame that pad a window at the
+    episode start (the memory bank's ages are each entry's true one). Returns U~_t
     (B, 5K, d) and e_t as one token (B, 1, d), the reshape of Eq. 7."""
 
     def __init__(self, d_h: int, d: int, pool: str = "mean", ages: Tensor | None = None):
         super().__init__()
         self.W_h, self.norm, self.W_e = nn.Linear(d_h, d), nn.LayerNorm(d), nn.Linear(d_h, d)
-        # Built only when switched on and on a forked RNG, so that every other weight starts
-        # the same with and without them (a paired comparison on one seed).
+        if pool not in INTENT_POOLS:
+            raise bad_value("pool", pool, INTENT_POOLS)
+        # Built only when switched on, on a stream of their own drawn from the outer RNG's state
+        # without advancing it: every other weight starts the same with and without them (a
+        # paired comparison on one seed), and theirs are not a copy of the next module's.
         with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(torch.randint(2 ** 62, ())) + 1)
             self.score = nn.Linear(d_h, 1) if pool == "attention" else None
             self.W_a = nn.Linear(d, d) if ages is not None else None
         if ages is not None:

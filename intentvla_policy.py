@@ -2,11 +2,12 @@
 ``intentvla_mini.py`` (as LeRobot's ``ACTPolicy`` wraps ``ACT``).
 
 What lives here: the boundary (``prepare_images``, ``check_finite``, and the network's
-``check_encoders`` when a policy is built: each input checked once, with an error naming the value and what is accepted); ``IntentVLAPolicy``
-(tokenizer, normalisation, ``compute_loss`` / ``generate_chunks``, the rollout API ``reset`` /
-``select_action`` / ``sample_chunks``, ``save_pretrained`` / ``from_pretrained``: JSON files
-and a plain state dict, written atomically, loaded without unpickling code); ``Rollout``, one
-closed-loop episode's state, so that ``select_actions`` steps many episodes in one pass.
+``check_encoders`` when a policy is built: each input checked once, with an error naming the
+value and what is accepted); ``IntentVLAPolicy`` (tokenizer, normalisation, ``compute_loss``
+/ ``generate_chunks``, the rollout API ``reset`` / ``select_action`` / ``sample_chunks``,
+``save_pretrained`` / ``from_pretrained``: JSON files and a plain state dict, written
+atomically, loaded without unpickling code); ``Rollout``, one closed-loop episode's state, so
+that ``select_actions`` steps many episodes in one pass.
 What does not: the network and its config (``intentvla_mini.py``), the tasks' instructions
 (``toy_env.py``), what training computes once from demos (``train_toy.py``), the history
 ablations (``evaluation.py``, through a rollout's ``history_transform``).
@@ -457,7 +458,7 @@ class IntentVLAPolicy(nn.Module):
             raise ValueError(f"{paths[NORM_FILE]}: {err}") from err
         state = load_tensors(paths[WEIGHTS_FILE], "weights file")
         if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
-            raise ValueError(f"{paths[WEIGHTS_FILE]}: not a state dict of tensors")
+            raise ValueError(f"{paths[WEIGHTS_FILE]}: not a state dict of tensors; accepted: what save_pretrained writes")
         broken = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
         if broken:
             raise ValueError(f"{paths[WEIGHTS_FILE]}: weights hold NaN or inf ({', '.join(broken[:3])}); "

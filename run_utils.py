@@ -95,7 +95,8 @@ def load_tensors(path: str, what: str):
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, foreign pickle, ...: all mean "not ours"
-        raise ValueError(f"{path}: not a readable {what} ({type(err).__name__}: {err})") from err
+        raise ValueError(f"{path}: not a readable {what} ({type(err).__name__}: {err}); accepted: an intact "
+                         "file of plain tensors that torch.save wrote") from err
 
 
 def _probe_write(path: str, write: Callable) -> None:

@@ -63,11 +63,13 @@ def record_mismatch(folder: str, settings: dict, require_finished: bool = True) 
 
 
 def settings_diff(saved: dict, now: dict) -> dict:
-    """{setting: (saved, now)} for every setting of ``now`` that ``saved`` holds otherwise; the
-    model's fields are compared one by one (as model.<field>), so a diff names the field. The
-    one comparison behind the run record, --resume and the notebooks' stored runs."""
+    """{setting: (saved, now)} for every setting that one side holds otherwise than the other
+    (None: that side leaves it out, as ``train_toy.training_fields`` leaves out a field added
+    later while it holds its old value); the model's fields are compared one by one (as
+    model.<field>), so a diff names the field. The one comparison behind the run record,
+    --resume and the notebooks' stored runs."""
     saved, now = _flat(saved), _flat(now)
-    return {k: (saved.get(k), v) for k, v in now.items() if saved.get(k) != v}
+    return {k: (saved.get(k), now.get(k)) for k in {**saved, **now} if saved.get(k) != now.get(k)}
 
 
 def _flat(settings: dict) -> dict:
@@ -85,7 +87,7 @@ def load_checkpoint(path: str) -> dict:
     (zip checksums) is refused."""
     ckpt = load_tensors(path, "checkpoint")
     if not isinstance(ckpt, dict) or not {"model", "optim", "step"} <= set(ckpt):
-        raise ValueError(f"{path}: not a train_toy checkpoint (keys model, optim, step)")
+        raise ValueError(f"{path}: not a train_toy checkpoint; accepted: a dict with the keys model, optim and step")
     return ckpt
 
 

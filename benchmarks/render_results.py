@@ -6,10 +6,11 @@
 The numbers live in ``results/default_job/records.json`` (the evaluation records of
 ``python train_toy.py``, seed 0, and of its two history ablations) and
 ``results/seed_table/records.json`` (seeds 5-9), with the development runs behind the recipe
-in ``results/development/records.json`` (transcribed). This script is their only writer into
-markdown: ``docs/results_tables.md`` entirely, and the README's blocks between
-``<!-- rendered: NAME -->`` and ``<!-- end rendered: NAME -->`` (the default table and the
-headline). ``tests/test_results_tables.py`` checks that both are what this script makes."""
+in ``results/development/records.json`` (transcribed), and the development runs of the
+history reader in ``results/history_reader/records.json``. This script is their only writer
+into markdown: ``docs/results_tables.md`` entirely, and the blocks between
+``<!-- rendered: NAME -->`` and ``<!-- end rendered: NAME -->`` of the README (the default
+table and the headline) and of docs/history_reader.md. ``tests/test_results_tables.py`` checks that both are what this script makes."""
 import argparse
 import json
 import os
@@ -20,6 +21,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_JOB = os.path.join(ROOT, "results", "default_job", "records.json")
 SEED_TABLE = os.path.join(ROOT, "results", "seed_table", "records.json")
 DEVELOPMENT = os.path.join(ROOT, "results", "development", "records.json")
+HISTORY_READER = os.path.join(ROOT, "results", "history_reader", "records.json")
+HISTORY_READER_MD = os.path.join(ROOT, "docs", "history_reader.md")
 TABLES_MD = os.path.join(ROOT, "docs", "results_tables.md")
 README = os.path.join(ROOT, "README.md")
 
@@ -179,13 +182,41 @@ def tables_md(job: dict, table: dict, dev: dict) -> str:
     return "\n".join(parts)
 
 
+def history_reader_table(dev: dict) -> list[str]:
+    """The development runs of the history reader, a table per group of tasks: success per row
+    and step budget in each column (a cue lag of the lag sweep's task, or a multi-goal task at
+    its benchmark lag), each seed's value and their mean."""
+    seeds, lines = dev["seeds"], []
+    for group in dict.fromkeys(r["group"] for r in dev["records"]):
+        recs = [r for r in dev["records"] if r["group"] == group]
+        if group == "multi_goal":
+            columns = [(f"{short(t)} (L = {next(r['cue_lag'] for r in recs if r['task'] == t)})", "task", t)
+                       for t in dict.fromkeys(r["task"] for r in recs)]
+        else:
+            columns = [(f"{short(recs[0]['task'])}, L = {lag}", "cue_lag", lag) for lag in sorted({r["cue_lag"] for r in recs})]
+        lines += ["| row | steps | " + " | ".join(f"{name}: seeds {', '.join(map(str, seeds))} (mean)"
+                                               for name, _, _ in columns) + " |", "|---|---|" + "---|" * len(columns)]
+        for row, label in dev["rows"].items():
+            for steps in sorted({r["steps"] for r in recs if r["row"] == row}):
+                cells = []
+                for _, key, value in columns:
+                    by_seed = {r["seed"]: r["success_rate"] for r in recs
+                               if (r["row"], r["steps"], r[key]) == (row, steps, value)}
+                    shown = ", ".join(f"{by_seed[s]:.2f}" if s in by_seed else "-" for s in seeds)
+                    cells.append(shown + (f" ({statistics.mean(by_seed.values()):.2f})" if len(by_seed) > 1 else ""))
+                lines.append(f"| {label} | {steps:,} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines[:-1]
+
+
 BLOCKS = {"default_table": lambda job, table: default_table(job),
           "headline": lambda job, table: headline(table)}
 
 
-def render_readme(text: str, job: dict, table: dict) -> str:
-    """The README with every rendered block replaced by what the records give."""
-    for name, make in BLOCKS.items():
+def render_readme(text: str, job: dict, table: dict, blocks: dict | None = None) -> str:
+    """The README (or another page, with its ``blocks``) with every rendered block replaced by
+    what the records give."""
+    for name, make in (BLOCKS if blocks is None else blocks).items():
         begin, end = f"<!-- rendered: {name} -->", f"<!-- end rendered: {name} -->"
         if begin not in text:
             continue
@@ -200,12 +231,16 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="only compare; exit 1 if a file differs")
     args = ap.parse_args(argv)
     job, table = load(DEFAULT_JOB), load(SEED_TABLE)
-    want = {TABLES_MD: tables_md(job, table, load(DEVELOPMENT)), README: render_readme(open(README).read(), job, table)}
+    reader = {"history_reader": lambda job, table: history_reader_table(load(HISTORY_READER))}
+    want = {TABLES_MD: tables_md(job, table, load(DEVELOPMENT)), README: render_readme(open(README).read(), job, table),
+            HISTORY_READER_MD: render_readme(open(HISTORY_READER_MD).read(), job, table, reader)
+            if os.path.exists(HISTORY_READER_MD) else None}
+    want = {p: text for p, text in want.items() if text is not None}
     stale = [p for p, text in want.items() if not os.path.exists(p) or open(p).read() != text]
     if args.check:
         for p in stale:
             print(f"out of date: {os.path.relpath(p, ROOT)}")
-        return 1 if stale else 0
+        return 1 if stale or len(want) < 3 else 0
     for p in stale:
         with open(p, "w") as f:
             f.write(want[p])

@@ -165,8 +165,12 @@ def stored_run_mismatch(cfg: TrainConfig) -> str:
         changed = train_plumbing.settings_diff(r.get("config", {}).get("train", {}), fields)
         if changed:
             return f"{path}: made with other settings (stored, wanted): {changed}"
-        model = json.loads(json.dumps(cfg.model_config(r["policy"]).to_dict()))
-        if r.get("config", {}).get("model") != model:
+        model = json.loads(json.dumps(tt.model_settings(cfg.model_config(r["policy"]))))
+        try:  # fields added later compare as the training settings do (train_toy.FIELDS_ADDED_LATER)
+            stored = json.loads(json.dumps(tt.model_settings(ivm.IntentVLAConfig.from_dict(r["config"]["model"]))))
+        except (KeyError, TypeError, ValueError):
+            stored = None
+        if stored != model:
             return f"{path}: the {r['policy']} policy was made with another model config"
     for v in cfg.variants():
         folder = os.path.join(cfg.out, v)

@@ -92,6 +92,7 @@ def build(variant, demos=None, **kw):
     (dict(variant="memory", memory_entries="vlm"), r"memory_entries=.vlm.; accepted: \(.context., .history.\)"),
     (dict(intent_pool="max"), r"intent_pool='max'; accepted: \('mean', 'attention'\)"),
     (dict(history_frame_age=1), r"history_frame_age=1; accepted: True or False"),
+    (dict(variant="frame", intent_pool="sum"), r"intent_pool='sum'; accepted: \('mean', 'attention'\)"),
 ])
 def test_config_rejects_bad_values(kw, pattern):
     with pytest.raises(ValueError, match=pattern):
@@ -306,6 +307,8 @@ def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_wer
     torch.manual_seed(0)
     switched = ivp.IntentVLAPolicy(tiny(intent_pool="attention", history_frame_age=True)).state_dict()
     assert set(switched) - set(plain) and all(torch.equal(plain[k], switched[k]) for k in plain)
+    added = [switched[k] for k in set(switched) - set(plain)]  # a stream of their own, no copy of a module's
+    assert not any(a.shape == b.shape and torch.equal(a, b) for a in added for b in plain.values())
     cfg = tt.TrainConfig()
     assert not set(tt.FIELDS_ADDED_LATER) & set(tt.training_fields(cfg)["model"])
     on = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, intent_pool="attention"))

@@ -38,3 +38,14 @@ def test_transcribed_records_say_so():
         assert t["source"].startswith("transcribed from the README") and t["command"] in t["source"]
         assert all(len(row) == len(t["columns"]) for row in t["rows"]), t["name"]
     assert os.path.exists(rr.DEFAULT_JOB)
+
+
+def test_the_history_reader_page_is_rendered_from_its_records():
+    dev = rr.load(rr.HISTORY_READER)
+    assert dev["records"] and {r["seed"] for r in dev["records"]} <= set(dev["seeds"]) == {15, 16}
+    assert all(r["command"].startswith("python train_toy.py") and f"--seed {r['seed']}" in r["command"]
+               for r in dev["records"])
+    with open(rr.HISTORY_READER_MD) as f:
+        text = f.read()
+    blocks = {"history_reader": lambda job, table: rr.history_reader_table(dev)}
+    assert text == rr.render_readme(text, None, None, blocks), "run: python benchmarks/render_results.py"
