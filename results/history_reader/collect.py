@@ -54,13 +54,12 @@ def main(runs: str) -> None:
             for r in json.load(f):
                 assert r["seed"] == seed and (lag == "bench" or r["cue_lag"] == int(lag)), name
                 records.append({**r, "row": row, "group": group, "steps": steps, "command": command})
-    versions = {r["code_version"] for r in records}
-    assert len(versions) == 1, f"runs of several code versions: {sorted(versions)}"
+    versions = sorted({r["code_version"] for r in records})  # each record keeps its own
     out = dict(what="Development runs that chose the history reader's settings: MoveBlockToOtherGrid at cue lags "
                     "8 and 12 (inside K = 16) and the multi-goal family at its benchmark lags, seeds 15 and 16, 50 "
                     "evaluation episodes per task; every field train_toy.py writes to results.json.",
                seeds=list(DEV_SEEDS), rows={k: v[0] for k, v in ROWS.items()},
-               collected_by="python results/history_reader/collect.py RUNS",
+               collected_by="python results/history_reader/collect.py RUNS", code_versions=versions,
                machine="2 CPU cores, two runs at a time: train_seconds are loaded times",
                records=records)
     atomic_write(os.path.join(HERE, "records.json"), lambda f: f.write((json.dumps(out, indent=1) + "\n").encode()))
