@@ -49,3 +49,21 @@ def test_the_history_reader_page_is_rendered_from_its_records():
         text = f.read()
     blocks = {"history_reader": lambda job, table: rr.history_reader_table(dev)}
     assert text == rr.render_readme(text, None, None, blocks), "run: python benchmarks/render_results.py"
+
+
+def test_what_the_history_reader_page_decides_is_what_its_records_show():
+    """docs/history_reader.md: the age term gains nothing beyond a cell's band (about +-0.14 at
+    50 episodes); at L = 12 both readers gain markedly from 2,000 steps and the bank stays ahead."""
+    recs = rr.load(rr.HISTORY_READER)["records"]
+
+    def mean(row, steps, lag):
+        vals = [r["success_rate"] for r in recs if (r["row"], r["steps"], r["cue_lag"], r["group"])
+                == (row, steps, lag, "MoveBlockToOtherGrid")]
+        assert len(vals) == 2, (row, steps, lag)
+        return sum(vals) / 2
+
+    for lag in (8, 12):
+        assert mean("intent_age", 1000, lag) - mean("intent", 1000, lag) < 0.14
+    for row in ("intent", "memory_gphi"):
+        assert mean(row, 2000, 12) - mean(row, 1000, 12) >= 0.1
+    assert mean("memory_gphi", 2000, 12) > mean("intent", 2000, 12)
