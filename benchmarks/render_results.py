@@ -184,24 +184,20 @@ def tables_md(job: dict, table: dict, dev: dict) -> str:
 
 def history_reader_table(dev: dict) -> list[str]:
     """The development runs of the history reader, a table per group of tasks: success per row
-    and step budget in each column (a cue lag of the lag sweep's task, or a multi-goal task at
-    its benchmark lag), each seed's value and their mean."""
+    and step budget in each column (a task at a cue lag), each seed's value and their mean."""
     seeds, lines = dev["seeds"], []
     for group in dict.fromkeys(r["group"] for r in dev["records"]):
         recs = [r for r in dev["records"] if r["group"] == group]
-        if group == "multi_goal":
-            columns = [(f"{short(t)} (L = {next(r['cue_lag'] for r in recs if r['task'] == t)})", "task", t)
-                       for t in dict.fromkeys(r["task"] for r in recs)]
-        else:
-            columns = [(f"{short(recs[0]['task'])}, L = {lag}", "cue_lag", lag) for lag in sorted({r["cue_lag"] for r in recs})]
+        cells_of = sorted({(r["cue_lag"], r["task"]) for r in recs})
+        columns = [(f"{short(task)}, L = {lag}", (lag, task)) for lag, task in cells_of]
         lines += ["| row | steps | " + " | ".join(f"{name}: seeds {', '.join(map(str, seeds))} (mean)"
-                                               for name, _, _ in columns) + " |", "|---|---|" + "---|" * len(columns)]
+                                               for name, _ in columns) + " |", "|---|---|" + "---|" * len(columns)]
         for row, label in dev["rows"].items():
             for steps in sorted({r["steps"] for r in recs if r["row"] == row}):
                 cells = []
-                for _, key, value in columns:
+                for _, (lag, task) in columns:
                     by_seed = {r["seed"]: r["success_rate"] for r in recs
-                               if (r["row"], r["steps"], r[key]) == (row, steps, value)}
+                               if (r["row"], r["steps"], r["cue_lag"], r["task"]) == (row, steps, lag, task)}
                     shown = ", ".join(f"{by_seed[s]:.2f}" if s in by_seed else "-" for s in seeds)
                     cells.append(shown + (f" ({statistics.mean(by_seed.values()):.2f})" if len(by_seed) > 1 else ""))
                 lines.append(f"| {label} | {steps:,} | " + " | ".join(cells) + " |")

@@ -67,3 +67,14 @@ def test_what_the_history_reader_page_decides_is_what_its_records_show():
     for row in ("intent", "memory_gphi"):
         assert mean(row, 2000, 12) - mean(row, 1000, 12) >= 0.1
     assert mean("memory_gphi", 2000, 12) > mean("intent", 2000, 12)
+
+
+def test_the_attention_pool_gains_nothing_beyond_a_cell_band_as_the_page_says():
+    recs = [r for r in rr.load(rr.HISTORY_READER)["records"] if r["group"] == "multi_goal" and r["cue_lag"] > 1]
+
+    def mean(row):
+        vals = [r["success_rate"] for r in recs if r["row"] == row]
+        assert len(vals) >= 2, row  # both tasks, one seed or more
+        return sum(vals) / len(vals)
+
+    assert mean("intent_attn") - mean("intent") < 0.14

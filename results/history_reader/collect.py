@@ -7,8 +7,8 @@ on MoveBlockToOtherGrid (the lag sweep's task) at a cue lag L inside the K = 16 
     python train_toy.py --tasks MoveBlockToOtherGrid --cue-lag L --seed S --threads 1 \\
         --eval-episodes 50 --no-figures --stage-cache CACHE --out RUNS/sS_LL_ROW  ROW'S FLAGS
 
-or on the multi-goal family at its benchmark lags (``--tasks multi_goal``, no --cue-lag, run
-folder ``sS_Lbench_mg_ROW``), with ROW'S FLAGS from ``ROWS`` below (a run folder ending in _2k
+or on the multi-goal family (``--tasks multi_goal``) at its benchmark lags (``--cue-lag 0``,
+run folder ``sS_Lbench_mg_ROW``) or at lag 1 (``sS_L1_mg_ROW``), with ROW'S FLAGS from ``ROWS`` below (a run folder ending in _2k
 or _4k also passes --steps 2000 or 4000). Then
 
     python results/history_reader/collect.py RUNS
@@ -48,7 +48,7 @@ def main(runs: str) -> None:
         steps = 1000 * int(match[5] or 1)
         assert seed in DEV_SEEDS and row in ROWS, name
         flags = ROWS[row][1] + (f" --steps {steps}" if steps != 1000 else "")
-        command = COMMAND.format(tasks=group, lag="" if lag == "bench" else f" --cue-lag {lag}", seed=seed,
+        command = COMMAND.format(tasks=group, lag=f" --cue-lag {0 if lag == 'bench' else lag}", seed=seed,
                                  name=name, flags=flags)
         with open(os.path.join(runs, name, "results.json")) as f:
             for r in json.load(f):
