@@ -274,18 +274,16 @@ class IntentVLAPolicy(nn.Module):
         drew them (``draw_flow``, e.g. once for all data-parallel ranks)."""
         with self.autocast():
             inputs = self.model_batch(batch)
-            return self._loss(batch, inputs)
-
-    def _loss(self, batch: dict, inputs: dict) -> Tensor:
-        if "actions" not in inputs:
-            raise ValueError("compute_loss needs batch['actions'] (B, H, d_a), the target chunks")
-        rows = len(inputs["actions"]) * self.config.flow_repeats
-        flow = {k: batch[k] for k in ("flow_noise", "flow_time") if k in batch} or self.draw_flow(len(inputs["actions"]))
-        noise, s = flow["flow_noise"].to(inputs["actions"]), flow["flow_time"].to(inputs["actions"])
-        if tuple(noise.shape) != (rows,) + tuple(inputs["actions"].shape[1:]) or tuple(s.shape) != (rows,):
-            raise ValueError(f"flow_noise {tuple(noise.shape)}, flow_time {tuple(s.shape)}; accepted: "
-                             f"({rows}, H, d_a) and ({rows},) (rows x flow_repeats)")
-        return self.model({**inputs, "flow_noise": noise, "flow_time": s})
+            if "actions" not in inputs:
+                raise ValueError("compute_loss needs batch['actions'] (B, H, d_a), the target chunks")
+            rows = len(inputs["actions"]) * self.config.flow_repeats
+            flow = ({k: batch[k] for k in ("flow_noise", "flow_time") if k in batch}
+                    or self.draw_flow(len(inputs["actions"])))
+            noise, s = flow["flow_noise"].to(inputs["actions"]), flow["flow_time"].to(inputs["actions"])
+            if tuple(noise.shape) != (rows,) + tuple(inputs["actions"].shape[1:]) or tuple(s.shape) != (rows,):
+                raise ValueError(f"flow_noise {tuple(noise.shape)}, flow_time {tuple(s.shape)}; accepted: "
+                                 f"({rows}, H, d_a) and ({rows},) (rows x flow_repeats)")
+            return self.model({**inputs, "flow_noise": noise, "flow_time": s})
 
     @torch.no_grad()
     def generate_chunks(self, batch: dict, n: int = 1) -> Tensor:
