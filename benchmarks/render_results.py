@@ -10,7 +10,8 @@ in ``results/development/records.json`` (transcribed), and the development runs 
 history reader in ``results/history_reader/records.json``. This script is their only writer
 into markdown: ``docs/results_tables.md`` entirely, and the blocks between
 ``<!-- rendered: NAME -->`` and ``<!-- end rendered: NAME -->`` of the README (the default
-table and the headline) and of docs/history_reader.md. ``tests/test_results_tables.py`` checks that both are what this script makes."""
+table and the headline) and of docs/history_reader.md. ``tests/test_results_tables.py``
+checks that each is what this script makes."""
 import argparse
 import json
 import os
@@ -229,14 +230,12 @@ def main(argv=None) -> int:
     job, table = load(DEFAULT_JOB), load(SEED_TABLE)
     reader = {"history_reader": lambda job, table: history_reader_table(load(HISTORY_READER))}
     want = {TABLES_MD: tables_md(job, table, load(DEVELOPMENT)), README: render_readme(open(README).read(), job, table),
-            HISTORY_READER_MD: render_readme(open(HISTORY_READER_MD).read(), job, table, reader)
-            if os.path.exists(HISTORY_READER_MD) else None}
-    want = {p: text for p, text in want.items() if text is not None}
+            HISTORY_READER_MD: render_readme(open(HISTORY_READER_MD).read(), job, table, reader)}
     stale = [p for p, text in want.items() if not os.path.exists(p) or open(p).read() != text]
     if args.check:
         for p in stale:
             print(f"out of date: {os.path.relpath(p, ROOT)}")
-        return 1 if stale or len(want) < 3 else 0
+        return 1 if stale else 0
     for p in stale:
         with open(p, "w") as f:
             f.write(want[p])

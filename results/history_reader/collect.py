@@ -8,8 +8,8 @@ on MoveBlockToOtherGrid (the lag sweep's task) at a cue lag L inside the K = 16 
         --eval-episodes 50 --no-figures --stage-cache CACHE --out RUNS/sS_LL_ROW  ROW'S FLAGS
 
 or on the multi-goal family (``--tasks multi_goal``) at its benchmark lags (``--cue-lag 0``,
-run folder ``sS_Lbench_mg_ROW``) or at lag 1 (``sS_L1_mg_ROW``), with ROW'S FLAGS from ``ROWS`` below (a run folder ending in _2k
-or _4k also passes --steps 2000 or 4000). Then
+run folder ``sS_Lbench_mg_ROW``) or at lag 1 (``sS_L1_mg_ROW``), with ROW'S FLAGS from
+``ROWS`` below (a run folder ending in _2k or _4k also passes --steps 2000 or 4000). Then
 
     python results/history_reader/collect.py RUNS
 
