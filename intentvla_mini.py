@@ -64,6 +64,7 @@ INTENT_POOLS = ("mean", "attention")  # Pool of e_t = W_e Pool(U_t) (Eq. 5)
 MEMORY_ENTRIES = ("context", "history")  # what a memory bank entry is: q_psi's tokens / frozen g_phi's
 N_SPECIAL = 5  # tokens kept per history frame: 1 camera + 4 registers (as IntentVLA keeps from VGGT)
 N_REGISTERS = N_SPECIAL - 1
+CUE_TARGET_DIM = 3  # a frame's cue marker as g_phi's optional pretraining target: [shows, x, y]
 INSTRUCTIONS_ACCEPTED = "a non-empty list of non-empty strings (the tasks' instructions)"
 
 
@@ -143,6 +144,10 @@ class IntentVLAConfig:
     """Cross-frame layers (vggt_mini: global + frame-wise pairs; cnn: temporal layers)."""
     freeze_history_encoder: bool = True
     """Freeze g_phi after its geometry pretraining, as the paper freezes VGGT."""
+    history_cue_target: bool = False
+    """g_phi's pretraining also regresses what each frame shows of a transient cue: whether a
+    cue marker shows and where (read from the pixels: frame content, never the intent label).
+    A departure: VGGT's targets are geometry only. False: geometry targets only."""
     use_intent_token: bool = True
     """Append e_t to the context (False: the 'fusion only' ablation)."""
     intent_pool: str = "mean"
@@ -581,6 +586,11 @@ class HistoryEncoder(nn.Module):
         self.frame_pos = learned_embedding(cfg.encoder_window().n_frames, 1, d_h)  # window position, oldest = 0
         self.camera_head = nn.Linear(d_h, cfg.geometry_dim)  # camera token -> its frame's geometry
         self.register_head = nn.Linear(N_REGISTERS * d_h, cfg.geometry_dim)  # registers -> change
+        # camera token -> [shows, x, y] of the frame's cue marker (config.history_cue_target).
+        # Built only when switched on, on a stream of its own (see HistoryProjection).
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(torch.randint(2 ** 62, ())) + 1)
+            self.cue_head = nn.Linear(d_h, CUE_TARGET_DIM) if cfg.history_cue_target else None
         # How many pretraining steps this encoder has seen (saved with the weights; 0 = never).
         self.register_buffer("pretrain_steps", torch.zeros((), dtype=torch.long))
 

@@ -291,7 +291,7 @@ def code_version() -> str:
 
 # Model fields added after runs and records were made, with the value every earlier run had:
 # while a field holds it, it is left out of the settings and keys, so those runs still count.
-FIELDS_ADDED_LATER = {"intent_pool": "mean", "history_frame_age": False}
+FIELDS_ADDED_LATER = {"intent_pool": "mean", "history_frame_age": False, "history_cue_target": False}
 
 
 def model_settings(config: ivm.IntentVLAConfig) -> dict:
@@ -585,6 +585,24 @@ def pretrain_context_encoder(policy: ivp.IntentVLAPolicy, frames, geometry, step
     return out
 
 
+def cue_marker_targets(frames: torch.Tensor) -> torch.Tensor:
+    """What each frame itself shows of a transient cue, g_phi's optional pretraining target
+    (config.history_cue_target): [shows, x, y], x and y the centre of the cue-coloured pixels
+    in [-1, 1] image coordinates (0, 0 where none shows).
+
+    Read from the pixels, so it is frame content and never the intent label: on the toy table
+    only the cue marker has the cue's colour (toy_env.CUE_RGB); a pixel counts when each
+    channel is within 40/255 of it (anti-aliased edge pixels drawn less than ~80% do not).
+    frames: float (N, 3, S, S) in [0, 1]. Returns (N, 3)."""
+    cue = torch.as_tensor(toy_env.CUE_RGB / 255.0, dtype=frames.dtype, device=frames.device)
+    mask = ((frames - cue[:, None, None]).abs().amax(1) < 40 / 255).float()  # (N, S, S)
+    count = mask.sum((1, 2))
+    coord = torch.linspace(-1.0, 1.0, frames.shape[-1], device=frames.device)
+    x = (mask.sum(1) * coord).sum(1) / count.clamp_min(1)  # columns
+    y = (mask.sum(2) * coord).sum(1) / count.clamp_min(1)  # rows
+    return torch.stack([(count > 0).float(), x, y], 1)
+
+
 def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step, frame_steps: int = 400,
                              window_steps: int = 300, frame_batch: int = 128, window_batch: int = 64,
                              lr: float = 1e-3, seed: int = 0) -> dict:
@@ -598,7 +616,9 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
          tokens computed once for all frames (as training will cache them): each frame's
          camera token again regresses its geometry, its four registers the change from the
          previous window frame (zero for the first).
-    Targets are standardised; losses are MSE (phase 2: camera + registers).
+    Targets are standardised; losses are MSE (phase 2: camera + registers). With
+    config.history_cue_target the camera token also regresses its frame's cue marker
+    (``cue_marker_targets``) in both phases, on tasks where some frame shows one.
 
     frames: uint8 (N,S,S,3) or float (N,3,S,S); episode, step: (N,) as in the demos.
     Returns {"frame_loss": [...], "window_loss": [...], "seconds": wall time}.
@@ -619,6 +639,14 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
     delta = delta / delta.flatten(0, 1).std(0).clamp_min(1e-3)
     gen = torch.Generator().manual_seed(seed)
     out, t0 = {"frame_loss": [], "window_loss": []}, time.time()
+    cue = cue_marker_targets(frames) if enc.cue_head is not None else None
+    if cue is not None and bool(cue[:, 0].any()):  # standardised as the geometry
+        cue = (cue - cue.mean(0)) / cue.std(0).clamp_min(1e-3)
+    else:  # no head, or a task without a transient cue: the geometry targets alone
+        cue = None
+
+    def with_cue(loss, camera_tokens, rows):
+        return loss if cue is None else loss + F.mse_loss(enc.cue_head(camera_tokens), cue[rows])
 
     def fit(n_steps, batch, loss_fn, name):
         opt = make_optimizer(enc.parameters(), lr)
@@ -631,14 +659,19 @@ def pretrain_history_encoder(policy_or_encoder, frames, geometry, episode, step,
 
     enc.requires_grad_(True)
     try:
-        fit(frame_steps, frame_batch, lambda rows: F.mse_loss(
-            enc.camera_head(enc.encode_frames(frames[rows])[:, 0]), geo_n[rows]), "frame_loss")
+        def frame_loss(rows):
+            camera = enc.encode_frames(frames[rows])[:, 0]
+            return with_cue(F.mse_loss(enc.camera_head(camera), geo_n[rows]), camera, rows)
+
+        fit(frame_steps, frame_batch, frame_loss, "frame_loss")
         with torch.no_grad():
             tokens = torch.cat([enc.encode_frames(frames[i: i + 512]) for i in range(0, len(frames), 512)])
 
         def window_loss(rows):
-            cam, reg = enc.geometry_predictions(enc.mix(tokens[window[rows]]), k)
-            return F.mse_loss(cam, geo_n[window[rows]]) + F.mse_loss(reg, delta[rows])
+            u = enc.mix(tokens[window[rows]])
+            cam, reg = enc.geometry_predictions(u, k)
+            camera = u.view(len(rows), k, ivm.N_SPECIAL, -1)[:, :, 0]
+            return with_cue(F.mse_loss(cam, geo_n[window[rows]]) + F.mse_loss(reg, delta[rows]), camera, window[rows])
 
         fit(window_steps, window_batch, window_loss, "window_loss")
     finally:

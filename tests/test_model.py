@@ -92,6 +92,7 @@ def build(variant, demos=None, **kw):
     (dict(variant="memory", memory_entries="vlm"), r"memory_entries=.vlm.; accepted: \(.context., .history.\)"),
     (dict(intent_pool="max"), r"intent_pool='max'; accepted: \('mean', 'attention'\)"),
     (dict(history_frame_age=1), r"history_frame_age=1; accepted: True or False"),
+    (dict(history_cue_target="yes"), r"history_cue_target='yes'; accepted: True or False"),
     (dict(variant="frame", intent_pool="sum"), r"intent_pool='sum'; accepted: \('mean', 'attention'\)"),
 ])
 def test_config_rejects_bad_values(kw, pattern):
@@ -305,7 +306,8 @@ def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_wer
     torch.manual_seed(0)
     plain = ivp.IntentVLAPolicy(tiny()).state_dict()
     torch.manual_seed(0)
-    switched = ivp.IntentVLAPolicy(tiny(intent_pool="attention", history_frame_age=True)).state_dict()
+    switched = ivp.IntentVLAPolicy(tiny(intent_pool="attention", history_frame_age=True,
+                                        history_cue_target=True)).state_dict()
     assert set(switched) - set(plain) and all(torch.equal(plain[k], switched[k]) for k in plain)
     added = [switched[k] for k in set(switched) - set(plain)]  # a stream of their own, no copy of a module's
     assert not any(a.shape == b.shape and torch.equal(a, b) for a in added for b in plain.values())
@@ -315,6 +317,47 @@ def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_wer
     assert tt.training_fields(on)["model"]["intent_pool"] == "attention"
     assert set(tt.FIELDS_ADDED_LATER) <= {f.name for f in dataclasses.fields(ivm.IntentVLAConfig)}
     assert all(getattr(ivm.IntentVLAConfig(), k) == v for k, v in tt.FIELDS_ADDED_LATER.items())
+
+
+@pytest.mark.parametrize("task", ["PickFlashedBlock", "InspectLabelAndPlace"])
+def test_cue_target_is_what_the_frame_shows(task):
+    """The cue target is read from the pixels: it shows on exactly the frames where the env
+    draws a cue, its position is zero elsewhere and tells the marker's place apart."""
+    rows = [(rec["obs"]["image"], rec["cue"]) for ep in range(4) for rec in toy_env.run_expert_episode(task, ep)[0]]
+    cue = tt.cue_marker_targets(ivp.prepare_images(np.stack([im for im, _ in rows]), 48))
+    shows = torch.tensor([c for _, c in rows])
+    assert shows.any() and torch.equal(cue[:, 0] > 0, shows)
+    assert torch.equal(cue[~shows, 1:], torch.zeros(int((~shows).sum()), 2))
+    assert cue[shows, 1].std() > 0.1  # the marker's column differs between episodes' cues
+
+
+def cue_demos(n_episodes=4):
+    """make_demos with a cue-coloured marker on frame 2 of each episode, left or right."""
+    demos = make_demos(n_episodes=n_episodes)
+    for i in np.flatnonzero(demos["step"] == 2):
+        col = 2 if demos["episode"][i] % 2 else 11
+        demos["images"][i, 12:15, col:col + 3] = toy_env.CUE_RGB.astype(np.uint8)
+    return demos
+
+
+def test_cue_target_is_taught_to_the_camera_token_and_leaves_cueless_tasks_alone():
+    def pretrained(demos, on):
+        torch.manual_seed(0)
+        policy = ivp.IntentVLAPolicy(tiny("intent", history_cue_target=on))
+        tt.pretrain_history_encoder(policy, demos["images"], demos["geometry"], demos["episode"], demos["step"],
+                                    frame_steps=150, window_steps=20, frame_batch=16, window_batch=8, lr=3e-3)
+        return policy
+
+    demos = cue_demos()
+    policy = pretrained(demos, True)
+    with torch.no_grad():
+        pred = policy.model.history_encoder.cue_head(tt.history_frame_tokens(policy, demos["images"])[:, 0])
+    shows, left = demos["step"] == 2, demos["episode"] % 2 == 1
+    assert pred[shows, 0].min() > pred[~shows, 0].max()  # whether it shows
+    assert pred[shows & left, 1].max() < pred[shows & ~left, 1].min()  # where
+    plain = make_demos(n_episodes=2)  # no cue anywhere: the switch changes no weight
+    on, off = pretrained(plain, True).state_dict(), pretrained(plain, False).state_dict()
+    assert all(torch.equal(off[k], on[k]) for k in off)
 
 
 def test_flow_loss_matches_hand_computation():
