@@ -1,5 +1,6 @@
 """The results tables and the README's headline are what benchmarks/render_results.py makes of
 the records: no number of the default run or the seed table is typed by hand."""
+import json
 import os
 
 from benchmarks import render_results as rr
@@ -78,3 +79,27 @@ def test_the_attention_pool_gains_nothing_beyond_a_cell_band_as_the_page_says():
         return sum(vals) / len(vals)
 
     assert mean("intent_attn") - mean("intent") < 0.14
+
+
+def test_the_cue_target_gains_on_the_multi_goal_family_and_the_chunk_follows_the_window():
+    """docs/history_reader.md: with history_cue_target success rises on both multi-goal tasks
+    at their benchmark lags (mean of both seeds and tasks by more than a two-seed band, ~0.10),
+    and on InspectLabelAndPlace the chunk follows a swapped window well above its chance."""
+    recs = [r for r in rr.load(rr.HISTORY_READER)["records"]
+            if r["group"] == "multi_goal" and r["cue_lag"] > 1 and r["steps"] == 1000]
+
+    def success(row):
+        return {(r["seed"], r["task"]): r["success_rate"] for r in recs if r["row"] == row}
+
+    plain, cue = success("intent"), success("intent_cue")
+    assert set(plain) == set(cue) and len(cue) == 4  # two seeds, two tasks
+    assert all(cue[k] >= plain[k] for k in cue)
+    assert sum(cue.values()) / 4 - sum(plain.values()) / 4 >= 0.10
+    for seed in (15, 16):
+        swapped = {}
+        for row in ("intent", "intent_cue"):
+            path = os.path.join(rr.ROOT, "results", "history_reader", f"probe_s{seed}_Lbench_mg_{row}.json")
+            with open(path) as f:
+                inspect = [r for r in json.load(f)["results"] if "InspectLabel" in r["task"]][0]
+            swapped[row] = inspect["chunk, swapped history"] - inspect["chance"]
+        assert swapped["intent_cue"] >= 0.2 and swapped["intent_cue"] > swapped["intent"] + 0.1, (seed, swapped)

@@ -30,6 +30,7 @@ ROWS = {
     "intent": ("IntentVLA-mini (K = 16, defaults)", "--policies intent"),
     "intent_age": ("+ frame age on U~_t", "--policies intent --history-frame-age"),
     "intent_attn": ("+ attention pool for e_t", "--policies intent --intent-pool attention"),
+    "intent_cue": ("+ cue target in g_phi's pretraining", "--policies intent --history-cue-target"),
     "memory_gphi": ("bank of frozen g_phi tokens", "--policies memory --memory-entries history"),
     "oracle": ("oracle intent (a ceiling)", "--policies oracle"),
 }
