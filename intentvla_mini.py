@@ -66,6 +66,10 @@ N_SPECIAL = 5  # tokens kept per history frame: 1 camera + 4 registers (as Inten
 N_REGISTERS = N_SPECIAL - 1
 CUE_TARGET_DIM = 3  # a frame's cue marker as g_phi's optional pretraining target: [shows, x, y]
 INSTRUCTIONS_ACCEPTED = "a non-empty list of non-empty strings (the tasks' instructions)"
+# Config fields added after runs, checkpoints and records were made, with the value every earlier
+# one had: a stored config without the field reads as that value (``from_dict``), and while a
+# run holds it the field is left out of its settings and keys (``train_toy.model_settings``).
+FIELDS_ADDED_LATER = {"intent_pool": "mean", "history_frame_age": False, "history_cue_target": False}
 
 
 def bad_value(name: str, value, accepted) -> ValueError:
@@ -279,13 +283,15 @@ class IntentVLAConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "IntentVLAConfig":
+        """The config a stored ``to_dict`` describes; a field added later that ``d`` lacks
+        takes the value earlier configs had (FIELDS_ADDED_LATER), not today's default."""
         if not isinstance(d, dict):
             raise ValueError(f"config must be a JSON object; got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown config fields {unknown}; accepted: {sorted(known)}")
-        return cls(**d)
+        return cls(**{**FIELDS_ADDED_LATER, **d})
 
 
 def _is_json_object(value) -> bool:

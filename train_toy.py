@@ -289,15 +289,11 @@ def code_version() -> str:
     return code_hash([m.__file__ for m, _ in parts], [name for _, skip in parts for name in skip])
 
 
-# Model fields added after runs and records were made, with the value every earlier run had:
-# while a field holds it, it is left out of the settings and keys, so those runs still count.
-FIELDS_ADDED_LATER = {"intent_pool": "mean", "history_frame_age": False, "history_cue_target": False}
-
-
 def model_settings(config: ivm.IntentVLAConfig) -> dict:
-    """A model config as JSON values, less the fields added later that hold their old value."""
-    return {k: v for k, v in config.to_dict().items()
-            if not (k in FIELDS_ADDED_LATER and v == FIELDS_ADDED_LATER[k])}
+    """A model config as JSON values, less the fields added later that hold their old value
+    (``intentvla_mini.FIELDS_ADDED_LATER``): while they do, the runs made before them count."""
+    old = ivm.FIELDS_ADDED_LATER
+    return {k: v for k, v in config.to_dict().items() if not (k in old and v == old[k])}
 
 
 def training_fields(cfg: TrainConfig) -> dict:

@@ -166,7 +166,7 @@ def stored_run_mismatch(cfg: TrainConfig) -> str:
         if changed:
             return f"{path}: made with other settings (stored, wanted): {changed}"
         model = json.loads(json.dumps(tt.model_settings(cfg.model_config(r["policy"]))))
-        try:  # fields added later compare as the training settings do (train_toy.FIELDS_ADDED_LATER)
+        try:  # fields added later compare as the training settings do (intentvla_mini.FIELDS_ADDED_LATER)
             stored = json.loads(json.dumps(tt.model_settings(ivm.IntentVLAConfig.from_dict(r["config"]["model"]))))
         except (KeyError, TypeError, ValueError):
             stored = None

@@ -312,11 +312,15 @@ def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_wer
     added = [switched[k] for k in set(switched) - set(plain)]  # a stream of their own, no copy of a module's
     assert not any(a.shape == b.shape and torch.equal(a, b) for a in added for b in plain.values())
     cfg = tt.TrainConfig()
-    assert not set(tt.FIELDS_ADDED_LATER) & set(tt.training_fields(cfg)["model"])
+    assert not set(ivm.FIELDS_ADDED_LATER) & set(tt.training_fields(cfg)["model"])
     on = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, intent_pool="attention"))
     assert tt.training_fields(on)["model"]["intent_pool"] == "attention"
-    assert set(tt.FIELDS_ADDED_LATER) <= {f.name for f in dataclasses.fields(ivm.IntentVLAConfig)}
-    assert all(getattr(ivm.IntentVLAConfig(), k) == v for k, v in tt.FIELDS_ADDED_LATER.items())
+    assert set(ivm.FIELDS_ADDED_LATER) <= {f.name for f in dataclasses.fields(ivm.IntentVLAConfig)}
+    assert all(getattr(ivm.IntentVLAConfig(), k) == v for k, v in ivm.FIELDS_ADDED_LATER.items())
+    stored = {k: v for k, v in ivm.IntentVLAConfig(intent_pool="attention").to_dict().items()
+              if k not in ivm.FIELDS_ADDED_LATER}  # a config saved before the fields existed
+    assert {k: getattr(ivm.IntentVLAConfig.from_dict(stored), k) for k in ivm.FIELDS_ADDED_LATER} == \
+        ivm.FIELDS_ADDED_LATER
 
 
 @pytest.mark.parametrize("task", ["PickFlashedBlock", "InspectLabelAndPlace"])
