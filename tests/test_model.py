@@ -323,16 +323,19 @@ def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_wer
         ivm.FIELDS_ADDED_LATER
 
 
-@pytest.mark.parametrize("task", ["PickFlashedBlock", "InspectLabelAndPlace"])
+@pytest.mark.parametrize("task", sorted(toy_env.TASKS))
 def test_cue_target_is_what_the_frame_shows(task):
     """The cue target is read from the pixels: it shows on exactly the frames where the env
-    draws a cue, its position is zero elsewhere and tells the marker's place apart."""
+    draws a cue (on the tasks without one, on none: there the target changes nothing), its
+    position is zero elsewhere and tells the marker's place apart."""
     rows = [(rec["obs"]["image"], rec["cue"]) for ep in range(4) for rec in toy_env.run_expert_episode(task, ep)[0]]
     cue = tt.cue_marker_targets(ivp.prepare_images(np.stack([im for im, _ in rows]), 48))
     shows = torch.tensor([c for _, c in rows])
-    assert shows.any() and torch.equal(cue[:, 0] > 0, shows)
+    assert torch.equal(cue[:, 0] > 0, shows)
     assert torch.equal(cue[~shows, 1:], torch.zeros(int((~shows).sum()), 2))
-    assert cue[shows, 1].std() > 0.1  # the marker's column differs between episodes' cues
+    assert bool(shows.any()) == (toy_env.TASKS[task].family == "multi_goal")
+    if shows.any():
+        assert cue[shows, 1].std() > 0.1  # the marker's column differs between episodes' cues
 
 
 def cue_demos(n_episodes=4):
