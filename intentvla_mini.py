@@ -151,7 +151,8 @@ class IntentVLAConfig:
     history_cue_target: bool = False
     """g_phi's pretraining also regresses what each frame shows of a transient cue: whether a
     cue marker shows and where (read from the pixels: frame content, never the intent label).
-    A departure: VGGT's targets are geometry only. False: geometry targets only."""
+    A departure: VGGT's targets are geometry only. False: geometry targets only. Only a toy
+    g_phi is pretrained here (a full-size one comes pretrained and ignores it)."""
     use_intent_token: bool = True
     """Append e_t to the context (False: the 'fusion only' ablation)."""
     intent_pool: str = "mean"

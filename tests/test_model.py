@@ -6,6 +6,7 @@ Synthetic data only (a bright square moving on a dark 16 px frame), tiny configs
 the whole file runs in well under two minutes on two CPU cores.
 """
 import dataclasses
+import json
 import math
 import os
 
@@ -601,6 +602,22 @@ def test_history_ablations_at_evaluation(variant):
 
 
 # ----------------------------------------------------------------------------- checkpoints
+def test_checkpoints_with_the_later_switches_round_trip_and_older_ones_still_load(tmp_path):
+    """A policy with every field added later switched on saves and loads whole; a checkpoint
+    saved before those fields existed (its config.json lacks them) loads as the old values."""
+    policy, _, _ = build("intent", intent_pool="attention", history_frame_age=True, history_cue_target=True)
+    policy.save_pretrained(tmp_path / "on")
+    loaded = ivp.IntentVLAPolicy.from_pretrained(tmp_path / "on")
+    assert loaded.config == policy.config and loaded.model.history_encoder.cue_head is not None
+    assert all(torch.equal(v, loaded.state_dict()[k]) for k, v in policy.state_dict().items())
+    old, _, _ = build("intent", **ivm.FIELDS_ADDED_LATER)
+    old.save_pretrained(tmp_path / "old")
+    path = tmp_path / "old" / ivp.CONFIG_FILE
+    path.write_text(json.dumps({k: v for k, v in json.loads(path.read_text()).items()
+                                if k not in ivm.FIELDS_ADDED_LATER}))
+    assert ivp.IntentVLAPolicy.from_pretrained(tmp_path / "old").config == old.config
+
+
 def test_save_load_round_trip_and_corrupt_files(tmp_path):
     policy, data, demos = build("intent")
     policy.save_pretrained(tmp_path / "ckpt")
