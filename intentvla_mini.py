@@ -41,6 +41,7 @@ Conventions
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -480,6 +481,17 @@ def conv_stem(channels: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+@contextlib.contextmanager
+def own_rng_stream():
+    """Build an optional module (one a switch adds) on a stream of its own, drawn from the
+    outer RNG's state without advancing it: every other weight starts the same with and without
+    the switch (a paired comparison on one seed), and its weights are not a copy of the next
+    module's (which a plain fork of the outer state would give)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(torch.randint(2 ** 62, ())) + 1)
+        yield
+
+
 def learned_embedding(*shape: int, std: float = 0.02) -> nn.Parameter:
     """A learned table (position, slot or token-type embedding), initialised N(0, std^2)."""
     return nn.Parameter(torch.randn(*shape) * std)
@@ -594,9 +606,7 @@ class HistoryEncoder(nn.Module):
         self.camera_head = nn.Linear(d_h, cfg.geometry_dim)  # camera token -> its frame's geometry
         self.register_head = nn.Linear(N_REGISTERS * d_h, cfg.geometry_dim)  # registers -> change
         # camera token -> [shows, x, y] of the frame's cue marker (config.history_cue_target).
-        # Built only when switched on, on a stream of its own (see HistoryProjection).
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(torch.randint(2 ** 62, ())) + 1)
+        with own_rng_stream():  # built only when switched on
             self.cue_head = nn.Linear(d_h, CUE_TARGET_DIM) if cfg.history_cue_target else None
         # How many pretraining steps this encoder has seen (saved with the weights; 0 = never).
         self.register_buffer("pretrain_steps", torch.zeros((), dtype=torch.long))
@@ -844,11 +854,7 @@ class HistoryProjection(nn.Module):
         self.W_h, self.norm, self.W_e = nn.Linear(d_h, d), nn.LayerNorm(d), nn.Linear(d_h, d)
         if pool not in INTENT_POOLS:
             raise bad_value("pool", pool, INTENT_POOLS)
-        # Built only when switched on, on a stream of their own drawn from the outer RNG's state
-        # without advancing it: every other weight starts the same with and without them (a
-        # paired comparison on one seed), and theirs are not a copy of the next module's.
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(torch.randint(2 ** 62, ())) + 1)
+        with own_rng_stream():  # built only when switched on
             self.score = nn.Linear(d_h, 1) if pool == "attention" else None
             self.W_a = nn.Linear(d, d) if ages is not None else None
         if ages is not None:
