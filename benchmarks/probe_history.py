@@ -35,8 +35,8 @@ miss of the pixel probe means "not linearly in the raw pixels", not "not in the 
 
 The argument is a run folder of ``train_toy.py`` (its ``run.json`` names the tasks, seed and
 cue lag; the policy is read from its ``intent/`` folder). The probes are fitted and scored on
-fresh expert demos made as the run's were, from seed + PROBE_SEED_OFFSET (neither the policy
-nor its g_phi saw them). This file only measures; nothing in it trains a policy.
+fresh expert demos made as the run's were, from seed PROBE_DEMO_SEED (neither the policy nor
+its g_phi saw them; no run trains on that seed). This file only measures; nothing in it trains a policy.
 """
 from __future__ import annotations
 
@@ -57,7 +57,9 @@ import train_toy  # noqa: E402
 from run_utils import write_json  # noqa: E402
 
 
-PROBE_SEED_OFFSET = 500  # the probes' demos: seed + this (mod 1000, the seeds there are), not trained on
+# The probes' demos, for every run: a seed set aside for them, so that a probe never reads the episodes
+# of a seed some run trains on, nor of the seeds kept for independent checks (17 and 30 and above).
+PROBE_DEMO_SEED = 29
 
 
 def decision_rows(demos) -> np.ndarray:
@@ -185,11 +187,14 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     settings = cli_checks.run_settings(policy_dir)
     cfg = train_toy.TrainConfig(**{k: v for k, v in settings.items() if k != "model"})
+    if cfg.seed == PROBE_DEMO_SEED:
+        ap.error(f"{args.run} was trained with seed {cfg.seed}, the seed of the probes' demos; accepted: "
+                 f"a run of any other seed")
     policy = ivp.IntentVLAPolicy.from_pretrained(policy_dir)
     policy.model.eval()
     # Fresh expert episodes, as the run's demos were made but from another seed: the policy and
     # its g_phi never saw them, so the probes measure the trained code, not its memory of them.
-    demos = [toy_env.collect_demos(t, cfg.n_demos, (cfg.seed + PROBE_SEED_OFFSET) % 1000, policy.config.image_size,
+    demos = [toy_env.collect_demos(t, cfg.n_demos, PROBE_DEMO_SEED, policy.config.image_size,
                                    perturb=cfg.demo_perturb, cue_lag=cfg.task_cue_lag(t)) for t in cfg.task_ids()]
     try:
         results = [probe_task(policy, d) for d in demos]

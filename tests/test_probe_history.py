@@ -56,3 +56,18 @@ def test_docs_probe_table_is_the_committed_record():
     assert all(abs(r["gate sigma(alpha)"] - 0.5) < 0.01 for r in saved["results"])
     flash = next(r for r in saved["results"] if "PickFlashed" in r["task"])
     assert flash["window, U_t"] < flash["window, pixels g_phi sees"]
+
+
+def test_the_probes_demo_seed_is_no_run_seed_and_not_kept_for_independent_checks():
+    from benchmarks.paper_tables import spec
+    seed = ph.PROBE_DEMO_SEED
+    assert seed != 17 and seed < 30  # 17 and 30 and above: kept for independent checks
+    assert seed not in range(0, 10) and seed not in spec.SUITE_SEEDS
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for path in ("results/paper_tables/records.json", "results/history_reader/records.json",
+                 "results/default_job/records.json"):
+        with open(os.path.join(root, path)) as f:
+            data = json.load(f)
+        records = data if isinstance(data, list) else data["records"]
+        seeds = {r["seed"] for r in records if "seed" in r} | ({data["seed"]} if "seed" in data else set())
+        assert seeds and seed not in seeds, path
