@@ -193,6 +193,30 @@ def test_start_place_only_for_crossing_tasks():
         toy_env.make_env("InspectLabelAndPlace").reset(seed=0, options={"start_place": 1})
 
 
+# A known flaw of this code, kept visible: PickFlashedBlock's geometry gives the flashed block's
+# position from the first frame, before the flash, where the frames do not show it (docs/tasks.md).
+GEOMETRY_NOT_FRAME_CONTENT = ("IntentVLAMini/PickFlashedBlock-v0",)
+
+
+@pytest.mark.parametrize("task_id", [pytest.param(t, marks=pytest.mark.xfail(
+    t in GEOMETRY_NOT_FRAME_CONTENT, strict=True, reason="the object's position is the intent there")) for t in TASK_IDS])
+def test_the_geometry_target_is_a_function_of_the_frame(task_id):
+    """The geometry pretrainings' target says nothing the frame does not show: in one layout,
+    frames that are bit-identical across the runs of every intent (the ambiguity windows) have
+    the same geometry vector, to well within a pixel."""
+    lag = toy_env.TASKS[task_id].benchmark_cue_lag
+    for seed in range(3):
+        runs = [toy_env.run_expert_episode(task_id, seed, options=o, cue_lag=lag)[0]
+                for o in toy_env.intent_options(task_id)]
+        by_frame: dict[bytes, list] = {}
+        for r in (r for run in runs for r in run):
+            by_frame.setdefault(r["obs"]["image"].tobytes(), []).append(r["geometry"])
+        alike = [g for g in by_frame.values() if len(g) > 1]
+        assert alike  # every task has identical frames in a layout (its windows)
+        for geometry in alike:
+            assert all(np.abs(g - geometry[0]).max() < 1e-3 for g in geometry[1:]), (seed, geometry)  # a pixel: 0.04
+
+
 @pytest.mark.parametrize("task_id", TASK_IDS)
 def test_outside_windows_nearest_neighbour_has_the_same_intent(task_id):
     """The issue's retrieval check: a frame's nearest neighbour in pixel space (any other
