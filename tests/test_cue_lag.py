@@ -107,7 +107,26 @@ def test_at_cue_lag_L_the_last_L_frames_before_a_decision_show_no_intent(task_id
     are the same for all intents, pixels and proprio, and all marked ambiguous; the frame
     before them (t - L) differs between intents: the lag is L, not shorter, not longer."""
     spec = toy_env.TASKS[task_id]
-    lag = spec.benchmark_cue_lag if which == "benchmark" else 3
+    check_lag_hides_the_intent(task_id, spec.benchmark_cue_lag if which == "benchmark" else 3)
+
+
+def suite_lags() -> list[tuple[str, int]]:
+    """Every (task, cue lag) the paper-tables suite trains at, other than the benchmark lags."""
+    from benchmarks.paper_tables import spec as suite
+    pairs = {(task, lag) for table in suite.TABLES.values() for group in table.groups
+             for task in suite.group_tasks(group) for lag in table.cue_lags
+             if lag not in (0, toy_env.TASKS[task].benchmark_cue_lag)}
+    return sorted(pairs)
+
+
+@pytest.mark.parametrize("task_id, lag", suite_lags())
+def test_at_every_lag_the_suite_runs_the_last_L_frames_show_no_intent(task_id, lag):
+    """The same at the lags of the lag sweep, the window-reach table and the lag-1 table."""
+    check_lag_hides_the_intent(task_id, lag)
+
+
+def check_lag_hides_the_intent(task_id: str, lag: int) -> None:
+    spec = toy_env.TASKS[task_id]
     for seed in range(2):
         decisions = []  # (destination, frames t-L .. t, proprio t-L .. t)
         for options in toy_env.intent_options(task_id):
