@@ -112,7 +112,7 @@ def test_back_and_forth_alias_is_real(task):
                                            ("MoveBlockToOppositeGrid", 4)])
 def test_crossing_path_alias_is_real(task, n_places):
     """Same layout, two sources: every carried frame from source k has a same-looking frame
-    from the source on the same line, heading the other way; for four grids, the carries of
+    (pixels and proprio) from the source on the same line, heading the other way; for four grids, the carries of
     all four sources meet at the centre in same-looking frames (M = 4)."""
     for seed in range(3):
         runs = [toy_env.run_expert_episode(task, seed, options={"start_place": k})[0]
@@ -124,6 +124,12 @@ def test_crossing_path_alias_is_real(task, n_places):
             partner = n_places - 1 - k  # the other end of the same line
             d = _min_pixel_distance(_images(carried[k]), _images(carried[partner]))
             assert d.max() <= ALIAS_TOL
+            # and the proprio of each frame's same-looking partner frame is the same too
+            a, b = _images(carried[k]), _images(carried[partner])
+            nearest = np.abs(a[:, None] - b[None]).max(axis=(2, 3, 4)).argmin(1)
+            p_k = np.stack([r["obs"]["proprio"] for r in carried[k]])
+            p_partner = np.stack([r["obs"]["proprio"] for r in carried[partner]])[nearest]
+            assert np.abs(p_k - p_partner).max() <= 1e-5
         if n_places == 4:
             # every frame labelled 4-way has a same-looking frame in each of the other runs
             centre = [np.stack([r["obs"]["image"] for r in c if r["info"]["num_intents"] == 4])
@@ -199,7 +205,8 @@ GEOMETRY_NOT_FRAME_CONTENT = ("IntentVLAMini/PickFlashedBlock-v0",)
 
 
 @pytest.mark.parametrize("task_id", [pytest.param(t, marks=pytest.mark.xfail(
-    t in GEOMETRY_NOT_FRAME_CONTENT, strict=True, reason="the object's position is the intent there")) for t in TASK_IDS])
+    t in GEOMETRY_NOT_FRAME_CONTENT, strict=True, reason="the object's position is the intent there"))
+    for t in TASK_IDS])
 def test_the_geometry_target_is_a_function_of_the_frame(task_id):
     """The geometry pretrainings' target says nothing the frame does not show: in one layout,
     frames that are bit-identical across the runs of every intent (the ambiguity windows) have
