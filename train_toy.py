@@ -812,8 +812,10 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                  interrupt_at: int | None = None) -> tuple[ivp.IntentVLAPolicy, dict]:
     """Train one multi-task policy of ``variant`` on ``demos``; returns it and its log.
 
-    Checkpoints are written every ``eval_every`` steps, at the end and on Ctrl-C; with
-    ``cfg.resume`` training continues from one and ends where an uninterrupted run ends.
+    Checkpoints are written every ``eval_every`` steps, at the end and on Ctrl-C (but for a
+    memory bank of q_psi's entries, which is rebuilt every ``eval_every`` steps: there the last
+    multiple's is kept); with ``cfg.resume`` training continues from one and ends where an
+    uninterrupted run ends.
     Under torchrun every rank builds the same policy, draws the same global batch and one draw
     of flow noise, and trains on its strided share; DDP averages the gradients, so a step is one
     step on the global batch; rank 0 alone writes and logs. ``interrupt_at`` simulates a Ctrl-C
@@ -890,6 +892,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                     ckpt.save(policy, opt, gen, step, log)
                     if data.memory is not None and policy.config.memory_entries == "context" and step < cfg.steps:
                         data.refresh_memory(policy)
+                        held = data.held_out()  # the held-out rows read the rebuilt banks too
                 if bar is not None and (step % 10 == 0 or step == cfg.steps):
                     shown = {"loss": loss.item(), **({"held-out": log["held_out_loss"][-1]} if log["held_out_loss"] else {})}
                     bar.update(step, **shown)
@@ -897,6 +900,12 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
             if ctrl_c.forced:
                 print(f"\n[{variant}] interrupted twice: the last checkpoint is the one written at a "
                       "multiple of --eval-every")
+                raise
+            if data.memory is not None and policy.config.memory_entries == "context" and step % cfg.eval_every:
+                # Its banks hold q_psi's entries as of the last multiple of eval_every; a checkpoint here
+                # would resume with banks of today's q_psi, which the uninterrupted run never reads.
+                print(f"\n[{variant}] interrupted at step {step}; the checkpoint of the last multiple of --eval-every "
+                      "is kept, the one step this policy's memory banks resume exactly from (continue with --resume)")
                 raise
             ckpt.save(policy, opt, gen, step, log)
             print(f"\n[{variant}] interrupted at step {step}; checkpoint saved to {ckpt.path} (continue with --resume)")

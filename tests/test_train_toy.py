@@ -61,18 +61,22 @@ def test_tiny_run_writes_a_valid_results_file(tmp_path, monkeypatch):
     assert all(r["history_ablation"] == "shuffle" for r in again)
 
 
-def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, monkeypatch):
+@pytest.mark.parametrize("variant,saved_at", [("intent", 5), ("memory", 3)])
+def test_resume_ends_where_an_uninterrupted_run_ends(tmp_path, monkeypatch, variant, saved_at):
+    """Ctrl-C at step 5 of 8 (checkpoints every 3), then --resume. A bank of q_psi's entries is
+    rebuilt every 3 steps from q_psi as it then is, so that row keeps the checkpoint of step 3:
+    resuming at 5 would rebuild its banks from step 5's q_psi."""
     monkeypatch.chdir(tmp_path)
     torch.set_num_threads(1)
     demos = tt.load_demos(["IntentVLAMini/MoveBlockToOtherGrid-v0"], tiny(tmp_path))
     straight = tiny(tmp_path, out=str(tmp_path / "a"), steps=8)
-    p1, log1 = tt.train_policy("intent", straight, demos)
+    p1, log1 = tt.train_policy(variant, straight, demos)
     broken = tiny(tmp_path, out=str(tmp_path / "b"), steps=8)
     with pytest.raises(KeyboardInterrupt):
-        tt.train_policy("intent", broken, demos, interrupt_at=5)
-    assert tt.load_checkpoint(os.path.join(broken.out, "intent", "checkpoint.pt"))["step"] == 5
+        tt.train_policy(variant, broken, demos, interrupt_at=5)
+    assert tt.load_checkpoint(os.path.join(broken.out, variant, "checkpoint.pt"))["step"] == saved_at
     resumed = tiny(tmp_path, out=str(tmp_path / "b"), steps=8, resume=True)
-    p2, log2 = tt.train_policy("intent", resumed, demos)
+    p2, log2 = tt.train_policy(variant, resumed, demos)
     for (k, a), (_, b) in zip(p1.state_dict().items(), p2.state_dict().items()):
         torch.testing.assert_close(a, b, msg=k)
     assert log1["held_out_loss"] == pytest.approx(log2["held_out_loss"])
