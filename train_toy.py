@@ -851,6 +851,8 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                              f"under torchrun: {data.per_task * len(demos)} rows a multiple of {world}, flow_repeats 1")
         model = torch.nn.parallel.DistributedDataParallel(policy)
 
+    # A bank of q_psi's entries follows q_psi as it trains: rebuilt every eval_every steps (DemoBatches)
+    banks_follow_q_psi = data.memory is not None and policy.config.memory_entries == "context"
     bar = ProgressBar(cfg.steps, f"[{variant}]") if rank == 0 else None
     t_start, budget = time.time() - log["train_seconds"], cfg.minutes * 60.0
     policy.train()
@@ -890,7 +892,7 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                     if variant in ivm.HISTORY_VARIANTS:
                         log["gate"].append(torch.sigmoid(policy.model.fusion.alpha).item())
                     ckpt.save(policy, opt, gen, step, log)
-                    if data.memory is not None and policy.config.memory_entries == "context" and step < cfg.steps:
+                    if banks_follow_q_psi and step < cfg.steps:
                         data.refresh_memory(policy)
                         held = data.held_out()  # the held-out rows read the rebuilt banks too
                 if bar is not None and (step % 10 == 0 or step == cfg.steps):
@@ -901,11 +903,12 @@ def train_policy(variant: str, cfg: TrainConfig, demos: dict[str, toy_env.Demos]
                 print(f"\n[{variant}] interrupted twice: the last checkpoint is the one written at a "
                       "multiple of --eval-every")
                 raise
-            if data.memory is not None and policy.config.memory_entries == "context" and step % cfg.eval_every:
+            if banks_follow_q_psi and step % cfg.eval_every:
                 # Its banks hold q_psi's entries as of the last multiple of eval_every; a checkpoint here
                 # would resume with banks of today's q_psi, which the uninterrupted run never reads.
-                print(f"\n[{variant}] interrupted at step {step}; the checkpoint of the last multiple of --eval-every "
-                      "is kept, the one step this policy's memory banks resume exactly from (continue with --resume)")
+                print(f"\n[{variant}] interrupted at step {step}; the last checkpoint (of a multiple of --eval-every, "
+                      "where this policy's memory banks are rebuilt, so it resumes exactly) is kept, if there is one "
+                      "(continue with --resume)")
                 raise
             ckpt.save(policy, opt, gen, step, log)
             print(f"\n[{variant}] interrupted at step {step}; checkpoint saved to {ckpt.path} (continue with --resume)")

@@ -36,7 +36,8 @@ miss of the pixel probe means "not linearly in the raw pixels", not "not in the 
 The argument is a run folder of ``train_toy.py`` (its ``run.json`` names the tasks, seed and
 cue lag; the policy is read from its ``intent/`` folder). The probes are fitted and scored on
 fresh expert demos made as the run's were, from seed PROBE_DEMO_SEED (neither the policy nor
-its g_phi saw them; no run trains on that seed). This file only measures; nothing in it trains a policy.
+its g_phi saw them; no run trains on that seed). This file only measures; nothing in it
+trains a policy.
 """
 from __future__ import annotations
 
