@@ -112,8 +112,8 @@ def test_back_and_forth_alias_is_real(task):
                                            ("MoveBlockToOppositeGrid", 4)])
 def test_crossing_path_alias_is_real(task, n_places):
     """Same layout, two sources: every carried frame from source k has a same-looking frame
-    (pixels and proprio) from the source on the same line, heading the other way; for four grids, the carries of
-    all four sources meet at the centre in same-looking frames (M = 4)."""
+    (pixels and proprio) from the source on the same line, heading the other way; for four
+    grids, the carries of all four sources meet at the centre in same-looking frames (M = 4)."""
     for seed in range(3):
         runs = [toy_env.run_expert_episode(task, seed, options={"start_place": k})[0]
                 for k in range(n_places)]
@@ -122,11 +122,11 @@ def test_crossing_path_alias_is_real(task, n_places):
         assert all(len(i) == 1 for i in intents) and len(set.union(*intents)) == n_places
         for k in range(n_places):
             partner = n_places - 1 - k  # the other end of the same line
-            d = _min_pixel_distance(_images(carried[k]), _images(carried[partner]))
-            assert d.max() <= ALIAS_TOL
-            # and the proprio of each frame's same-looking partner frame is the same too
             a, b = _images(carried[k]), _images(carried[partner])
-            nearest = np.abs(a[:, None] - b[None]).max(axis=(2, 3, 4)).argmin(1)
+            dist = np.abs(a[:, None] - b[None]).max(axis=(2, 3, 4))  # as _min_pixel_distance, kept whole
+            assert dist.min(axis=1).max() <= ALIAS_TOL
+            # and the proprio of each frame's same-looking partner frame is the same too
+            nearest = dist.argmin(axis=1)
             p_k = np.stack([r["obs"]["proprio"] for r in carried[k]])
             p_partner = np.stack([r["obs"]["proprio"] for r in carried[partner]])[nearest]
             assert np.abs(p_k - p_partner).max() <= 1e-5
