@@ -68,8 +68,9 @@ N_REGISTERS = N_SPECIAL - 1
 CUE_TARGET_DIM = 3  # a frame's cue marker as g_phi's optional pretraining target: [shows, x, y]
 INSTRUCTIONS_ACCEPTED = "a non-empty list of non-empty strings (the tasks' instructions)"
 # Config fields added after runs, checkpoints and records were made, with the value every earlier
-# one had: a stored config without the field reads as that value (``from_dict``), and while a
-# run holds it the field is left out of its settings and keys (``train_toy.model_settings``).
+# one had (today's default may differ: history_cue_target): a stored config without the field
+# reads as that value (``from_dict``), and while a run holds it the field is left out of its
+# settings and keys (``train_toy.model_settings``).
 FIELDS_ADDED_LATER = {"intent_pool": "mean", "history_frame_age": False, "history_cue_target": False}
 
 
@@ -149,11 +150,13 @@ class IntentVLAConfig:
     """Cross-frame layers (vggt_mini: global + frame-wise pairs; cnn: temporal layers)."""
     freeze_history_encoder: bool = True
     """Freeze g_phi after its geometry pretraining, as the paper freezes VGGT."""
-    history_cue_target: bool = False
+    history_cue_target: bool = True
     """g_phi's pretraining also regresses what each frame shows of a transient cue: whether a
     cue marker shows and where (read from the pixels: frame content, never the intent label).
-    A departure: VGGT's targets are geometry only. False: geometry targets only. Only a toy
-    g_phi is pretrained here (a full-size one comes pretrained and ignores it)."""
+    A departure: VGGT's targets are geometry only. False: geometry targets only. On by default,
+    decided on development seeds (docs/history_reader.md); on a task without a cue it changes
+    no number. Only a toy g_phi is pretrained here (a full-size one comes pretrained and
+    ignores it)."""
     use_intent_token: bool = True
     """Append e_t to the context (False: the 'fusion only' ablation)."""
     intent_pool: str = "mean"

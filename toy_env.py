@@ -987,8 +987,13 @@ class MoveBlockToOppositeGridEnv(MoveBlockToOtherGridEnv):
 
     task = TaskSpec(
         "MoveBlockToOppositeGrid", "crossing_path",
-        "move the block to the opposite grid", 4, ("reach", "carry"), 75, benchmark_cue_lag=20,
+        "move the block to the opposite grid", 4, ("reach", "carry"), 75, benchmark_cue_lag=8,
         holds=1)
+    # Benchmark lag 8, its family's: the main table measures inside the paper's scope ("choose the
+    # shortest window that covers the key disambiguating event"), and by the window-coverage table
+    # (results/window_coverage_opposite_grid.md, measured before any result at this lag) 16 frames
+    # cover every decision here at L = 8, 12 and 16 and 0.90 of them at L = 20. L = 20, past
+    # K = 16, stays in the window-reach and lag-sweep tables, which teach the limit.
 
     def _sample_layout(self, rng):
         centre = rng.uniform(-0.1, 0.1, size=2)
@@ -1092,6 +1097,17 @@ class PickFlashedBlockEnv(_TransientCueEnv):
 
     def _block_untouched(self) -> bool:
         return not self.holding and np.abs(np.array(self.obj.position) - self.places[self.start_place]).max() < 1e-9
+
+    def geometry(self) -> np.ndarray:
+        """As ``ToyTaskEnv.geometry``, but while the flashed block stands untouched the object
+        xy is the row's centre: the three blocks look alike, so which one is the pymunk body is
+        the intent, not frame content (giving its position taught g_phi the flash from the
+        first frame on). Once the block is touched it is the one under the gripper or off the
+        row, and its position is what the frame shows."""
+        out = super().geometry()
+        if self._block_untouched():
+            out[2:4] = self.places[:3].mean(axis=0)
+        return out
 
     def _waiting_pose(self, tol=AT_TOL):
         return self._block_untouched() and np.hypot(*(np.array(self.agent.position) - self.home)) < tol

@@ -163,15 +163,16 @@ def test_window_coverage_shows_the_three_contrasts():
     """benchmarks/window_coverage.py on 3 layouts: at the benchmark lags, last-4 misses rows
     that 16 frames recover (MoveBlockOutAndBack), 4-of-16 misses the flash that 16 consecutive
     frames see (PickFlashedBlock), and only K = 24 reaches the cue 20 steps back
-    (MoveBlockToOppositeGrid); the frame alone recovers nothing."""
+    (MoveBlockToOppositeGrid at L = 20); the frame alone recovers nothing."""
     import importlib.util
     import os
     path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks", "window_coverage.py")
     spec = importlib.util.spec_from_file_location("window_coverage", path)
     wc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(wc)
-    cov = {name: wc.coverage(wc.layout_episodes(name, 3, toy_env.TASKS[toy_env.resolve_task(name)].benchmark_cue_lag))
-           for name in ("MoveBlockOutAndBack", "PickFlashedBlock", "MoveBlockToOppositeGrid")}
+    lags = {"MoveBlockOutAndBack": 0, "PickFlashedBlock": 0, "MoveBlockToOppositeGrid": 20}  # 0: benchmark lag
+    cov = {name: wc.coverage(wc.layout_episodes(name, 3, lag or toy_env.TASKS[toy_env.resolve_task(name)].benchmark_cue_lag))
+           for name, lag in lags.items()}
     assert cov["MoveBlockOutAndBack"]["last4"] < 0.9 and cov["MoveBlockOutAndBack"]["last16"] == 1.0
     assert cov["PickFlashedBlock"]["4of16"] < cov["PickFlashedBlock"]["last16"] - 0.3
     assert cov["MoveBlockToOppositeGrid"]["last16"] < 1.0 == cov["MoveBlockToOppositeGrid"]["last24"]

@@ -72,8 +72,9 @@ def test_the_model_defaults_the_model_page_names():
     assert cfg.history_k == 16 and "(K = 16)" in prose("README.md") + prose("docs", "paper_tables.md")
 
 
-def kept_table(name: str) -> dict[str, dict[str, float]]:
-    """A benchmark's kept output under results/: per task (first column), its named columns."""
+def kept_table(name: str, key=lambda cells: cells[0]) -> dict:
+    """A benchmark's kept output under results/: per task (first column; ``key`` of a row's
+    cells for another key), its named columns."""
     lines = [line.split() for line in read("results", name).split("```")[1].strip().splitlines()]
     head = next(i for i, cells in enumerate(lines) if cells and cells[0] == "task")
     cols = lines[head][1:]
@@ -82,26 +83,32 @@ def kept_table(name: str) -> dict[str, dict[str, float]]:
             return float(cell)
         except ValueError:
             return cell  # an interval "lo-hi"
-    return {cells[0]: dict(zip(cols, map(number, cells[1:]))) for cells in lines[head + 1:]}
+    return {key(cells): dict(zip(cols, map(number, cells[1:]))) for cells in lines[head + 1:]}
 
 
 def test_what_docs_tasks_says_of_the_window_coverage_is_the_kept_output():
     """'last-4 cannot recover the held stretches of the lag-8 tasks, 16 consecutive frames can;
     on PickFlashedBlock the flash falls between the samples of 4-of-16 ... while 16 consecutive
-    frames see it; on MoveBlockToOppositeGrid only K = 24 (or the whole episode) recovers every
-    row; on the bimanual tasks ... 8 frames reach the last frame before it'."""
+    frames see it; on the bimanual tasks ... 8 frames reach the last frame before it'; and
+    'every benchmark lag lies inside the window K = 16': 16 consecutive frames recover as much
+    as the whole episode, while on MoveBlockToOppositeGrid at L = 20 16 frames recover 0.90 of
+    the rows and 24 all of them (its coverage at L = 8-20, measured before its lag was chosen)."""
     cov = kept_table("window_coverage.md")
     assert set(cov) == {spec.name for spec in toy_env.TASKS.values()}
     for name, row in cov.items():
         assert row["L"] == next(s.benchmark_cue_lag for s in toy_env.TASKS.values() if s.name == name)
         assert row["frame"] == 0.0
-    for name in ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "HandOverPillBottle", "HandOverRoller"):
+    for name in ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "MoveBlockToOppositeGrid",
+                 "HandOverPillBottle", "HandOverRoller"):
         assert cov[name]["last4"] < 1.0 == cov[name]["last16"], name
+    assert all(row["last16"] == row["full"] for row in cov.values())
     for name in ("HandOverPillBottle", "HandOverRoller"):
         assert cov[name]["last8"] == 1.0
     assert cov["PickFlashedBlock"]["4of16"] < 0.5 < cov["PickFlashedBlock"]["last16"]
-    opposite = cov["MoveBlockToOppositeGrid"]
-    assert opposite["last16"] < 1.0 == opposite["last24"] == opposite["full"]
+    opposite = kept_table("window_coverage_opposite_grid.md", key=lambda cells: int(cells[1]))
+    assert opposite[cov["MoveBlockToOppositeGrid"]["L"]]["last16"] == 1.0
+    assert opposite[20]["last16"] == 0.90 and opposite[20]["last24"] == 1.0 == opposite[20]["full"]
+    assert "16 frames recover 0.90 of the rows and 24 all of them" in prose("docs", "tasks.md")
 
 
 def test_what_the_results_page_says_of_the_aliasing_ceiling_is_the_kept_output():

@@ -305,7 +305,7 @@ def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_wer
     """A field added after records were made changes nothing while it holds its old value:
     the same initial weights (its modules are built on a forked RNG), the same settings."""
     torch.manual_seed(0)
-    plain = ivp.IntentVLAPolicy(tiny()).state_dict()
+    plain = ivp.IntentVLAPolicy(tiny(**ivm.FIELDS_ADDED_LATER)).state_dict()
     torch.manual_seed(0)
     switched = ivp.IntentVLAPolicy(tiny(intent_pool="attention", history_frame_age=True,
                                         history_cue_target=True)).state_dict()
@@ -313,11 +313,14 @@ def test_switches_added_later_leave_the_default_network_and_its_keys_as_they_wer
     added = [switched[k] for k in set(switched) - set(plain)]  # a stream of their own, no copy of a module's
     assert not any(a.shape == b.shape and torch.equal(a, b) for a in added for b in plain.values())
     cfg = tt.TrainConfig()
-    assert not set(ivm.FIELDS_ADDED_LATER) & set(tt.training_fields(cfg)["model"])
+    old_values = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **ivm.FIELDS_ADDED_LATER))
+    assert not set(ivm.FIELDS_ADDED_LATER) & set(tt.training_fields(old_values)["model"])
+    assert tt.training_fields(cfg)["model"]["history_cue_target"] is True  # a default decided later
     on = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, intent_pool="attention"))
     assert tt.training_fields(on)["model"]["intent_pool"] == "attention"
     assert set(ivm.FIELDS_ADDED_LATER) <= {f.name for f in dataclasses.fields(ivm.IntentVLAConfig)}
-    assert all(getattr(ivm.IntentVLAConfig(), k) == v for k, v in ivm.FIELDS_ADDED_LATER.items())
+    assert {k for k, v in ivm.FIELDS_ADDED_LATER.items() if getattr(ivm.IntentVLAConfig(), k) != v} == \
+        {"history_cue_target"}  # the one default decided on development seeds
     stored = {k: v for k, v in ivm.IntentVLAConfig(intent_pool="attention").to_dict().items()
               if k not in ivm.FIELDS_ADDED_LATER}  # a config saved before the fields existed
     assert {k: getattr(ivm.IntentVLAConfig.from_dict(stored), k) for k in ivm.FIELDS_ADDED_LATER} == \

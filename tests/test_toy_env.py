@@ -199,14 +199,7 @@ def test_start_place_only_for_crossing_tasks():
         toy_env.make_env("InspectLabelAndPlace").reset(seed=0, options={"start_place": 1})
 
 
-# A known flaw of this code, kept visible: PickFlashedBlock's geometry gives the flashed block's
-# position from the first frame, before the flash, where the frames do not show it (docs/tasks.md).
-GEOMETRY_NOT_FRAME_CONTENT = ("IntentVLAMini/PickFlashedBlock-v0",)
-
-
-@pytest.mark.parametrize("task_id", [pytest.param(t, marks=pytest.mark.xfail(
-    t in GEOMETRY_NOT_FRAME_CONTENT, strict=True, reason="the object's position is the intent there"))
-    for t in TASK_IDS])
+@pytest.mark.parametrize("task_id", TASK_IDS)
 def test_the_geometry_target_is_a_function_of_the_frame(task_id):
     """The geometry pretrainings' target says nothing the frame does not show: in one layout,
     frames that are bit-identical across the runs of every intent (the ambiguity windows) have
