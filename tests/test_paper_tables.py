@@ -129,6 +129,17 @@ def test_claims_weigh_each_gap_against_two_binomial_standard_errors():
     assert "**within noise, not resolved**" in pt.verdict(pt.NOISE, "c", "n")
 
 
+def test_a_within_d_target_holds_on_the_point_estimate_and_fails_only_beyond_its_band():
+    """('within', d): a at most d below b. Band of 0.80 vs 0.90 on 400 episodes: 0.05."""
+    within = ("within", 0.08)
+    assert pt.check_relations([(side(0.85, 400), within, side(0.90, 400))])[0] is True
+    assert pt.check_relations([(side(0.95, 400), within, side(0.90, 400))])[0] is True  # above b holds
+    assert pt.check_relations([(side(0.80, 400), within, side(0.90, 400))])[0] == pt.NOISE  # 0.02 short, band 0.05
+    assert pt.check_relations([(side(0.70, 400), within, side(0.90, 400))])[0] is False  # 0.12 short
+    assert pt.check_relations([(side(0.85, 20), within, side(0.90, 20))])[0] is True  # a wide band does not
+    # stop a point estimate within d from holding: the line prints the band beside it
+
+
 def test_band_parts_add_the_binomial_and_the_seed_spread():
     # one side: T = 2 cells at p = 0.5, S = 4 seeds, E = 50 episodes, c = 0.06
     a = pt.Side((0.5, 0.5), 4, 50, 0.06)
@@ -527,6 +538,37 @@ def test_committed_tables_render_from_the_committed_records():
     records = [r for r in committed_records() if r["seed"] in pt.SUITE_SEEDS]
     spreads = pt.training_spreads(records)  # every row's seed spread, over all its records (as rendered)
     for name, table in pt.TABLES.items():
+        recs = pt.table_records(records, table)[0]
+        if name == "lag_sweep":
+            lines = pt.render_lag_sweep(recs, table, spreads)
+        elif name == "replan":
+            lines = pt.render_replan(recs, table)
+        else:
+            claims = (pt.main_claims(recs, table, spreads) if name == "main"
+                      else [pt.family_claim(recs, table, name, spreads)])
+            lines = pt.render_grid(recs, table)[2:] + claims
+        for line in lines:
+            assert line in text, (name, line)
+
+
+REPORT = os.path.join(os.path.dirname(RESULTS), "paper_tables_report")
+
+
+def test_the_report_seeds_tables_render_from_their_records():
+    """The re-run on the report seeds (under way): its tables.md holds, for every table it has
+    rendered, what the renderer makes of its records.json, and its records are checked (read
+    through RecordStore) and on the report seeds only."""
+    records = pt.RecordStore(REPORT).read()
+    assert {r["seed"] for r in records} <= {20, 21, 22}
+    assert {r["train_steps"] for r in records} <= {2000}
+    if not records:
+        return
+    text = open(os.path.join(REPORT, "tables.md")).read()
+    spreads = pt.training_spreads(records)
+    rendered = [name for name, table in pt.TABLES.items() if f"## {table.title}" in text]
+    assert "main" in rendered
+    for name in rendered:
+        table = pt.TABLES[name]
         recs = pt.table_records(records, table)[0]
         if name == "lag_sweep":
             lines = pt.render_lag_sweep(recs, table, spreads)

@@ -223,8 +223,10 @@ def check_relations(relations) -> tuple:
     when a exceeds b by more than the noise band (``band_parts``), fails when b exceeds a by more, and is within noise otherwise; '>=' fails
     only when b exceeds a by more than the band; '~' fails when the gap is outside the band
     and holds inside it only if the band is narrow (at most TIE_BAND: a wide band would let any
-    two rows "tie"), else is within noise. Returns (verdict, a note of each relation's band
-    and its parts)."""
+    two rows "tie"), else is within noise; ('within', d), a target "a at most d below b", holds
+    when b - a <= d, fails when b - a exceeds d by more than the band, and is within noise
+    between (so it holds on the point estimate even where the band is wider than d: its
+    line prints the band). Returns (verdict, a note of each relation's band and its parts)."""
     states, notes = [], []
     for side_a, op, side_b in relations:
         a, b = side_a.mean, side_b.mean
@@ -234,7 +236,10 @@ def check_relations(relations) -> tuple:
         band = parts[2]
         notes.append(band_note(parts))
         gap = a - b
-        if op == "~":
+        if isinstance(op, tuple) and op[0] == "within":
+            short_of = -gap - op[1]  # how far a falls below b - d
+            states.append(True if short_of <= 0 else (False if short_of > band else NOISE))
+        elif op == "~":
             states.append(False if abs(gap) > band else (True if band <= TIE_BAND else NOISE))
         elif op == ">=":
             states.append(False if gap < -band else True)
