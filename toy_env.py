@@ -1099,13 +1099,16 @@ class PickFlashedBlockEnv(_TransientCueEnv):
         return not self.holding and np.abs(np.array(self.obj.position) - self.places[self.start_place]).max() < 1e-9
 
     def geometry(self) -> np.ndarray:
-        """As ``ToyTaskEnv.geometry``, but while the flashed block stands untouched the object
-        xy is the row's centre: the three blocks look alike, so which one is the pymunk body is
-        the intent, not frame content (giving its position taught g_phi the flash from the
-        first frame on). Once the block is touched it is the one under the gripper or off the
-        row, and its position is what the frame shows."""
+        """As ``ToyTaskEnv.geometry``, but while the flashed block stands on its pad as drawn
+        (not held, within half a pixel of the 48-px frame: untouched, or set back there) the
+        object xy is the row's centre: the three blocks then look alike, so which one is the
+        pymunk body is the intent, not frame content (giving its position taught g_phi the
+        flash from the first frame on). Otherwise it is the one under the gripper or off its
+        pad, and its position is what the frame shows."""
         out = super().geometry()
-        if self._block_untouched():
+        half_pixel = 1.0 / DEFAULT_IMAGE_SIZE  # the table's 2 units span the frame
+        at_pad = np.abs(np.array(self.obj.position) - self.places[self.start_place]).max() < half_pixel
+        if at_pad and not self.holding:
             out[2:4] = self.places[:3].mean(axis=0)
         return out
 

@@ -135,7 +135,8 @@ def test_a_within_d_target_holds_on_the_point_estimate_and_fails_only_beyond_its
     assert pt.check_relations([(side(0.85, 400), within, side(0.90, 400))])[0] is True
     assert pt.check_relations([(side(0.95, 400), within, side(0.90, 400))])[0] is True  # above b holds
     assert pt.check_relations([(side(0.80, 400), within, side(0.90, 400))])[0] == pt.NOISE  # 0.02 short, band 0.05
-    assert pt.check_relations([(side(0.70, 400), within, side(0.90, 400))])[0] is False  # 0.12 short
+    assert pt.check_relations([(side(0.70, 400), within, side(0.90, 400))])[0] is False  # 0.04 past d
+    assert pt.check_relations([(side(0.82, 400), within, side(0.90, 400))])[0] is True  # b - a == d exactly
     assert pt.check_relations([(side(0.85, 20), within, side(0.90, 20))])[0] is True  # a wide band does not
     # stop a point estimate within d from holding: the line prints the band beside it
 

@@ -199,6 +199,20 @@ def test_start_place_only_for_crossing_tasks():
         toy_env.make_env("InspectLabelAndPlace").reset(seed=0, options={"start_place": 1})
 
 
+def test_a_flashed_block_set_back_on_its_pad_is_the_row_centre_in_the_geometry():
+    """PickFlashedBlock: wherever the flashed block stands on its pad as drawn (untouched, or
+    dropped back there: perturbed demos do), the three blocks look alike and the geometry's
+    object is the row's centre; off its pad by more than half a pixel, it is its position."""
+    env = toy_env.make_env("PickFlashedBlock").unwrapped
+    env.reset(seed=0)
+    centre = env.places[:3].mean(axis=0)
+    assert np.allclose(env.geometry()[2:4], centre)
+    pad = env.places[env.start_place]
+    for offset, expected in ((0.01, centre), (0.05, pad + 0.05)):
+        env.obj.position = tuple(pad + offset)
+        assert not env.holding and np.allclose(env.geometry()[2:4], expected, atol=1e-6), offset
+
+
 @pytest.mark.parametrize("task_id", TASK_IDS)
 def test_the_geometry_target_is_a_function_of_the_frame(task_id):
     """The geometry pretrainings' target says nothing the frame does not show: in one layout,

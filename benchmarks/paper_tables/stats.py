@@ -237,8 +237,8 @@ def check_relations(relations) -> tuple:
         notes.append(band_note(parts))
         gap = a - b
         if isinstance(op, tuple) and op[0] == "within":
-            short_of = -gap - op[1]  # how far a falls below b - d
-            states.append(True if short_of <= 0 else (False if short_of > band else NOISE))
+            short_of = -gap - op[1]  # how far a falls below b - d (1e-9: b - a == d in floats holds)
+            states.append(True if short_of <= 1e-9 else (False if short_of > band else NOISE))
         elif op == "~":
             states.append(False if abs(gap) > band else (True if band <= TIE_BAND else NOISE))
         elif op == ">=":
