@@ -992,8 +992,8 @@ class MoveBlockToOppositeGridEnv(MoveBlockToOtherGridEnv):
     # Benchmark lag 8, its family's: the main table measures inside the paper's scope ("choose the
     # shortest window that covers the key disambiguating event"), and by the window-coverage table
     # (results/window_coverage_opposite_grid.md, measured before any result at this lag) 16 frames
-    # cover every decision here at L = 8, 12 and 16 and 0.90 of them at L = 20. L = 20, past
-    # K = 16, stays in the window-reach and lag-sweep tables, which teach the limit.
+    # cover every decision here at L = 8, 12 and 16 and 0.90 of them at L = 20 (24 frames: all).
+    # The limit past K = 16 is what the lag sweep teaches (MoveBlockToOtherGrid, L up to 28).
 
     def _sample_layout(self, rng):
         centre = rng.uniform(-0.1, 0.1, size=2)

@@ -26,13 +26,16 @@ from run_utils import atomic_write  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEV_SEEDS = (15, 16)
+# The runs were made before the cue target became the default: every row without it passes
+# --no-history-cue-target (the records' commands say so; collected before, they said nothing,
+# which then meant off).
 ROWS = {
-    "intent": ("IntentVLA-mini (K = 16, defaults)", "--policies intent"),
-    "intent_age": ("+ frame age on U~_t", "--policies intent --history-frame-age"),
-    "intent_attn": ("+ attention pool for e_t", "--policies intent --intent-pool attention"),
+    "intent": ("IntentVLA-mini (K = 16, no cue target)", "--policies intent --no-history-cue-target"),
+    "intent_age": ("+ frame age on U~_t", "--policies intent --no-history-cue-target --history-frame-age"),
+    "intent_attn": ("+ attention pool for e_t", "--policies intent --no-history-cue-target --intent-pool attention"),
     "intent_cue": ("+ cue target in g_phi's pretraining", "--policies intent --history-cue-target"),
-    "memory_gphi": ("bank of frozen g_phi tokens", "--policies memory --memory-entries history"),
-    "oracle": ("oracle intent (a ceiling)", "--policies oracle"),
+    "memory_gphi": ("bank of frozen g_phi tokens", "--policies memory --memory-entries history --no-history-cue-target"),
+    "oracle": ("oracle intent (a ceiling)", "--policies oracle --no-history-cue-target"),
 }
 COMMAND = ("python train_toy.py --tasks {tasks}{lag} --seed {seed} --threads 1 "
            "--eval-episodes 50 --no-figures --stage-cache CACHE --out RUNS/{name} {flags}")
