@@ -648,18 +648,22 @@ def test_the_icc_summary_is_the_icc_table():
 
 @pytest.mark.slow
 def test_one_job_of_the_main_table_reproduces_its_record(tmp_path, monkeypatch):
-    """Reruns IntentVLA-mini on the multi-goal family at the benchmark lags (seed 10, about
-    6 minutes on 2 cores) and compares with the committed record."""
+    """Reruns IntentVLA-mini on the multi-goal family at the benchmark lags (report seed 20,
+    2,000 steps: about 12 minutes on 2 cores) and compares with the committed record of the
+    report seeds' re-run."""
+    stored = [c for c in pt.RecordStore(REPORT).read() if c["row"] == "intent" and c["group"] == "multi_goal"
+              and c["seed"] == 20 and c["cue_lag"] == 0 and c["replan"] == 4]
+    if not stored:
+        pytest.skip("the report seeds' re-run has no record of this job yet (results/paper_tables_report)")
     out = str(tmp_path / "out")
     os.makedirs(out)
-    shutil.copy(os.path.join(RESULTS, "fingerprints.json"), out)
-    suite = pt.Suite(out, str(tmp_path / "runs"), steps=1000, episodes=50, threads=1)
-    job = pt.Job("intent", "multi_goal", 0, 4, 10)
+    shutil.copy(os.path.join(REPORT, "fingerprints.json"), out)
+    suite = pt.Suite(out, str(tmp_path / "runs"), steps=2000, episodes=50, threads=1)
+    job = pt.Job("intent", "multi_goal", 0, 4, 20)
     assert pt.run_unit([vars(job)], vars(suite))["ran"] == [job.name()]
     for r in json.load(open(os.path.join(out, "records.json"))):
-        stored = next(c for c in committed_records() if c["row"] == "intent" and c["task"] == r["task"]
-                      and c["seed"] == 10 and c["cue_lag"] == 0 and c["replan"] == 4)
-        assert abs(r["success_rate"] - stored["success_rate"]) <= 0.15, r["task"]
+        mine = next(c for c in stored if c["task"] == r["task"])
+        assert abs(r["success_rate"] - mine["success_rate"]) <= 0.15, r["task"]
 
 
 def test_the_per_seed_lag_sweep_lines_are_the_committed_records():
