@@ -213,9 +213,13 @@ def table_minutes(table, costs: dict, episodes: int) -> float:
 
 
 def jobs_minutes(jobs_: list, costs: dict, episodes: int) -> float:
+    """Minutes of ``jobs_`` (a training shared by replan intervals counted once); a job whose
+    row and group have no committed time yet (a table that joined the suite since) is left out."""
     total, trained = 0.0, set()
     for job in jobs_:
-        fixed, per_episode = costs.get((job.row, job.group), (float("nan"), float("nan")))
+        if (job.row, job.group) not in costs:
+            continue
+        fixed, per_episode = costs[(job.row, job.group)]
         key = (job.row, job.group, job.cue_lag)
         total += (0.0 if key in trained else fixed) + per_episode * episodes
         trained.add(key)
@@ -223,7 +227,8 @@ def jobs_minutes(jobs_: list, costs: dict, episodes: int) -> float:
 
 
 def suite_minutes(costs: dict, episodes: int) -> float:
-    """Minutes of jobs one seed of every table costs (a job two tables share counted once)."""
+    """Minutes of jobs one seed of every table costs (a job two tables share counted once; the
+    jobs without a committed time left out: ``jobs_minutes``)."""
     return jobs_minutes(spec.jobs_to_run(spec.TABLES, [0]), costs, episodes)
 
 

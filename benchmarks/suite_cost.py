@@ -104,7 +104,8 @@ def main(argv=None) -> None:
     loads = [0.0] * args.workers
     for u in units:  # longest first, each to the least loaded worker
         loads[loads.index(min(loads))] += u
-    print(f"{len(jobs)} jobs with committed times ({', '.join(args.tables)}; seeds {args.seeds})")
+    timed = [t for t in args.tables if any(j in parts for j in spec.jobs_of(spec.TABLES[t], args.seeds))]
+    print(f"{len(jobs)} jobs with committed times ({', '.join(timed)}; seeds {args.seeds})")
     print(f"per job: rest without g_phi {q_only:.0f} s (q_psi ~{q_psi:.0f} s of it), with g_phi {both:.0f} s "
           f"(g_phi ~{g_phi:.0f} s)")
     print(f"distinct q_psi pretrainings {len(q_keys)}, g_phi pretrainings {len(g_keys)}, trainings "

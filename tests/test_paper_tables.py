@@ -111,6 +111,35 @@ def test_claims_say_reproduces_or_not_with_the_numbers():
     assert "not measured yet" in pt.main_claims([], pt.TABLES["main"])[0]
 
 
+def test_the_targets_weigh_intentvla_mini_against_its_ceiling_and_the_baselines():
+    """The targets table: within 0.08 of the oracle on every family, above 4-of-16 on every
+    family, above both banks, and within 0.10 of the oracle at both lags of the lag sweep's
+    task; each line says which and reads the main table's records beside its own."""
+    other_grid = "IntentVLAMini/MoveBlockToOtherGrid-v0"
+    main = {"raw_uniform": 0.3, "memory": 0.2, "memory_gphi": 0.25, "intent": 0.85, "oracle": 0.9}
+    records = [record(row, task, seed, value, group=toy_env.TASKS[task].family)
+               for row, value in main.items() for task in toy_env.TASKS for seed in (20, 21, 22)]
+    lagged = [{**record(row, other_grid, seed, value, group="MoveBlockToOtherGrid"), "cue_lag": lag}
+              for lag, values in ((8, {"intent": 0.86, "oracle": 0.9}), (12, {"intent": 0.6, "oracle": 0.9}))
+              for row, value in values.items() for seed in (20, 21, 22)]
+    section = pt.table_section("targets", pt.TABLES["targets"], records + lagged, pt.training_spreads(records + lagged))
+    lines = {line.split(":")[0]: line for line in section if line.startswith("- ")}
+    assert len(lines) == 4
+    assert "**reproduces**" in lines["- IntentVLA-mini within 0.08 of the oracle on each family's mean"]
+    assert "**reproduces**" in lines["- IntentVLA-mini above 4-of-16 on every family"]
+    assert "0.85 vs 0.20 (q_psi bank) and 0.25 (g_phi bank)" in lines["- IntentVLA-mini above both memory banks on the mean"]
+    lag_line = lines["- K = 16 within 0.10 of the oracle on MoveBlockToOtherGrid at L = 8 and L = 12"]
+    assert "**does NOT reproduce**" in lag_line and "L = 8: 0.86 vs 0.90, L = 12: 0.60 vs 0.90" in lag_line
+    assert "| IntentVLA-mini (K = 16) | 0.86 ± 0.00 | 0.60 ± 0.00 |" in section
+    assert all("not measured yet" in line for line in pt.table_section("targets", pt.TABLES["targets"], [], {})
+               if line.startswith("- "))
+    reach = pt.family_claim(
+        [{**record(row, "IntentVLAMini/MoveBlockToOppositeGrid-v0", s, v, group="MoveBlockToOppositeGrid"), "cue_lag": 20}
+         for row, v in (("intent_k8", 0.3), ("intent", 0.35), ("intent_k24", 0.8)) for s in (20, 21, 22)],
+        pt.TABLES["window_reach"], "window_reach")
+    assert reach.startswith("- K = 24 above K = 16 and K = 8 where only 24 frames reach the cue: **reproduces**")
+
+
 def side(p, episodes, seeds=1, spread=None, cells=1):
     return pt.Side((p,) * cells, seeds, episodes, spread)
 
@@ -301,11 +330,12 @@ def test_fast_mode_runs_every_table_and_a_second_run_reruns_nothing(tmp_path, mo
     text = open(os.path.join(out, "tables.md")).read()
     for heading in ("AliasBench-mini", "cue lag 1", "History window K", "History encoder", "Components",
                     "Success against cue lag", "trained once, run at every r", "ICC-L2", "P_switch by M",
-                    "Inference efficiency"):
+                    "Inference efficiency", "past K = 16", "Targets inside the window's reach"):
         assert heading in text, heading
     records = json.load(open(os.path.join(out, "records.json")))
     assert {r["row"] for r in records} == {name for t in pt.TABLES.values() for name in t.rows}
-    assert {r["replan"] for r in records} == {4, 6} and {r["cue_lag"] for r in records} == {0, 1}
+    assert {r["replan"] for r in records} == {4, 6}
+    assert {r["cue_lag"] for r in records} == {lag for t in pt.TABLES.values() for lag in t.cue_lags[:1]} == {0, 1, 8, 20}
     assert all(np.isfinite(r["success_rate"]) and "icc_l2_xy_mean" in r and "p_switch_by_m" in r for r in records)
     assert all(r["threads"] == 1 and r["eval_key"] == r["stage_keys"]["eval"] for r in records)
     assert all({"demos", "context", "train", "eval"} <= set(r["stage_keys"]) for r in records)
@@ -538,17 +568,11 @@ def test_committed_tables_render_from_the_committed_records():
     # the tables render the suite's seeds (seeds beyond them serve other checks: docs/noise.md)
     records = [r for r in committed_records() if r["seed"] in pt.SUITE_SEEDS]
     spreads = pt.training_spreads(records)  # every row's seed spread, over all its records (as rendered)
-    for name, table in pt.TABLES.items():
-        recs = pt.table_records(records, table)[0]
-        if name == "lag_sweep":
-            lines = pt.render_lag_sweep(recs, table, spreads)
-        elif name == "replan":
-            lines = pt.render_replan(recs, table)
-        else:
-            claims = (pt.main_claims(recs, table, spreads) if name == "main"
-                      else [pt.family_claim(recs, table, name, spreads)])
-            lines = pt.render_grid(recs, table)[2:] + claims
-        for line in lines:
+    # the tables it was rendered with (tables joined the suite since: they are not in this history)
+    rendered = [name for name, table in pt.TABLES.items() if f"## {table.title}" in text]
+    assert {"main", "window", "components", "lag_sweep", "replan"} <= set(rendered)
+    for name in rendered:
+        for line in pt.table_section(name, pt.TABLES[name], records, spreads):
             assert line in text, (name, line)
 
 
@@ -567,19 +591,9 @@ def test_the_report_seeds_tables_render_from_their_records():
     text = open(os.path.join(REPORT, "tables.md")).read()
     spreads = pt.training_spreads(records)
     rendered = [name for name, table in pt.TABLES.items() if f"## {table.title}" in text]
-    assert "main" in rendered
+    assert set(rendered) == set(pt.TABLES)  # rendered over every table (--render), not one stage's
     for name in rendered:
-        table = pt.TABLES[name]
-        recs = pt.table_records(records, table)[0]
-        if name == "lag_sweep":
-            lines = pt.render_lag_sweep(recs, table, spreads)
-        elif name == "replan":
-            lines = pt.render_replan(recs, table)
-        else:
-            claims = (pt.main_claims(recs, table, spreads) if name == "main"
-                      else [pt.family_claim(recs, table, name, spreads)])
-            lines = pt.render_grid(recs, table)[2:] + claims
-        for line in lines:
+        for line in pt.table_section(name, pt.TABLES[name], records, spreads):
             assert line in text, (name, line)
 
 

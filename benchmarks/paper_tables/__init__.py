@@ -19,7 +19,8 @@ for its job counts, and nothing is trained again.
     <out>/fingerprints.json  the stage fingerprints of each code version (``keys.py``)
     <out>/job_seconds.json   each finished job's wall time
     <out>/tables.md          the tables: mean +- sd over seeds per task, per family and overall,
-                             and a line per claim saying whether the paper's ordering reproduces
+                             a line per claim saying whether the paper's ordering reproduces,
+                             and the project's targets for IntentVLA-mini inside its window
     <out>/*.png              the main table's success per family, the lag sweep, P_switch against r
 
 The package, one concern a module: ``spec`` (rows, tables, jobs and their settings),
@@ -37,9 +38,10 @@ from .spec import (FAMILY_GROUPS, FAST_GROUP, FAST_SIZES, ROWS, SUITE_SEEDS, TAB
 from .stats import (NOISE, TIE_BAND, cell, check_relations, claim_side, complete_seeds, family_claim,  # noqa: F401
                     lag_sweep_claims, main_claims, mean_of, mean_sd, noise, per_seed, pooled_side, select,
                     seeds_note, table_records, verdict, Side, band_parts, training_spread, training_spreads, spread_terms,
-                    Claim, main_claim_list, family_claim_of, resized, seeds_for_band)
+                    Claim, main_claim_list, family_claim_of, resized, seeds_for_band, target_claim_list,
+                    TARGET_GAP, LAG_TARGET_GAP)
 from .render import (render, render_efficiency, render_grid, render_icc, render_lag_sweep, render_p_switch,  # noqa: F401
-                     render_replan, settings_note)
+                     render_replan, render_targets, settings_note, table_section)
 from .records import RecordStore  # noqa: F401
 from .keys import Keys  # noqa: F401
 from .jobs import Suite, counted, run_unit, run_units, trained_policy_dir  # noqa: F401

@@ -15,7 +15,7 @@ from . import jobs as jobs_mod
 from .keys import Keys, prove
 from .records import RecordStore
 from .render import write_outputs
-from .spec import FAMILY_GROUPS, FAST_GROUP, ROWS, SUITE_SEEDS, TABLE_ORDER, TABLES, jobs_to_run
+from .spec import FAMILY_GROUPS, FAST_GROUP, READS_MAIN, ROWS, SUITE_SEEDS, TABLE_ORDER, TABLES, jobs_to_run
 
 ROOT = jobs_mod.ROOT
 
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seeds", type=cli_checks.int_range(0), nargs="+", default=list(SUITE_SEEDS),
                     help="seeds of every job (0-9 were used to develop and report the default job)")
     ap.add_argument("--tables", nargs="+", default=list(TABLE_ORDER), choices=TABLE_ORDER,
-                    help="tables to run and render (icc and p_switch read the main table's jobs)")
+                    help="tables to run and render (targets, icc and p_switch read the main table's jobs too)")
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS, help="run only the jobs on these families")
     ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
                     help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows)")
@@ -78,7 +78,7 @@ def main(argv=None) -> None:
                  "--engine dask and --threads >= 1 (the workers' thread count is part of each training's key)")
     command = "python -m benchmarks.paper_tables " + " ".join(argv if argv is not None else sys.argv[1:])
     tables = {n: TABLES[n] for n in args.tables if n in TABLES}
-    if ("icc" in args.tables or "p_switch" in args.tables) and "main" not in tables:
+    if any(name in args.tables for name in READS_MAIN) and "main" not in tables:
         tables["main"] = TABLES["main"]  # they read its jobs
     if args.fast:  # one short task for every table (so tables share jobs), one lag, two intervals
         tables = {n: dataclasses.replace(t, groups=(FAST_GROUP,), cue_lags=t.cue_lags[:1], replans=t.replans[-2:])

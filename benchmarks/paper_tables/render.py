@@ -12,8 +12,8 @@ import toy_env
 from run_utils import atomic_write
 
 from .spec import FAMILY_GROUPS, ROWS, TABLES, Table, group_tasks, short
-from .stats import (cell, family_claim, lag_sweep_claims, main_claims, per_seed, select, seeds_note, training_spreads,
-                    table_records, pooled, SPREAD_MIN_CELLS)
+from .stats import (cell, family_claim, lag_sweep_claims, main_claims, per_seed, select, seeds_note, target_claim_list,
+                    training_spreads, table_records, pooled, SPREAD_MIN_CELLS)
 
 def render_grid(records, table: Table, metric: str = "success_rate", by_task: bool = False) -> list[str]:
     """A markdown table: one line per row; a column per group (the average of its tasks) or,
@@ -61,26 +61,8 @@ def render(records: list[dict], efficiency: list[dict] | None, tables: dict, nam
            f"training, evaluation){f'; {untimed} more finished jobs have no time kept' if untimed else ''}.", "",
            spread_note(spreads), ""]
     for name in names:
-        if name in ("icc", "p_switch", "efficiency"):
-            continue
-        table = tables[name]
-        recs, partly = table_records(records, table)
-        out += [f"## {table.title}", ""]
-        if table.paper:
-            out += [f"Paper: {table.paper}.", ""]
-        out += partly
-        if name == "lag_sweep":
-            out += render_lag_sweep(recs, table, spreads)
-        elif name == "replan":
-            out += render_replan(recs, table)
-        else:
-            out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
-            if name == "main":
-                out += ["", "Per task:", ""] + render_grid(recs, table, by_task=True)
-                out += [""] + main_claims(recs, table, spreads) + [""] + render_cost_rows()
-            else:
-                out += [""] + [family_claim(recs, table, name, spreads)]
-        out.append("")
+        if name not in ("icc", "p_switch", "efficiency"):
+            out += table_section(name, tables[name], records, spreads) + [""]
     main_recs = table_records(records, tables["main"])[0] if "main" in tables else records
     if "icc" in names:  # both read the main table's jobs, on its complete seeds
         out += render_icc(main_recs) + [""]
@@ -89,6 +71,25 @@ def render(records: list[dict], efficiency: list[dict] | None, tables: dict, nam
     if "efficiency" in names:
         out += render_efficiency(efficiency) + [""]
     return "\n".join(out)
+
+
+def table_section(name: str, table: Table, records, spreads: dict) -> list[str]:
+    """One table's section of ``tables.md``: its title, the paper's numbers, a note where it is
+    partly run, its cells and its claim lines, from ``records`` (those that count; the targets
+    also read the main table's)."""
+    recs, partly = table_records(records, table)
+    out = [f"## {table.title}", ""] + ([f"Paper: {table.paper}.", ""] if table.paper else []) + partly
+    if name == "lag_sweep":
+        return out + render_lag_sweep(recs, table, spreads)
+    if name == "replan":
+        return out + render_replan(recs, table)
+    if name == "targets":
+        return out + render_targets(recs, table, table_records(records, TABLES["main"])[0], spreads)
+    out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
+    if name == "main":
+        return out + ["", "Per task:", ""] + render_grid(recs, table, by_task=True) + [""] + \
+            main_claims(recs, table, spreads) + [""] + render_cost_rows()
+    return out + [""] + [family_claim(recs, table, name, spreads)]
 
 
 def render_cost_rows() -> list[str]:
@@ -113,17 +114,32 @@ def spread_note(spreads: dict) -> str:
             "measured, and the sizes it implies: [docs/noise.md](../../docs/noise.md).")
 
 
-def render_lag_sweep(recs, table: Table, spreads: dict | None = None) -> list[str]:
-    group = table.groups[0]
-    tasks = group_tasks(group)
-    lags = [lag for lag in table.cue_lags]
-    recs = select(recs, group=group, replan=table.replans[0])
+def render_lag_grid(recs, table: Table) -> list[str]:
+    """Success per row (lines) and cue lag (columns) on a table of one group."""
+    tasks = group_tasks(table.groups[0])
+    recs = select(recs, group=table.groups[0], replan=table.replans[0])
     lines = [f"Success on {', '.join(short(t) for t in tasks)} ({seeds_note(recs)}):", "",
-             "| row | " + " | ".join(f"lag {lag}" for lag in lags) + " |", "|" + " --- |" * (len(lags) + 1)]
+             "| row | " + " | ".join(f"lag {lag}" for lag in table.cue_lags) + " |",
+             "|" + " --- |" * (len(table.cue_lags) + 1)]
     for row in table.rows:
-        cells = [cell(per_seed(select(recs, row=row, cue_lag=lag), "success_rate", tasks)) for lag in lags]
+        cells = [cell(per_seed(select(recs, row=row, cue_lag=lag), "success_rate", tasks)) for lag in table.cue_lags]
         lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
-    return lines + [""] + lag_sweep_claims(recs, table, spreads) + ["", "Figure: `lag_sweep.png`."]
+    return lines
+
+
+def render_lag_sweep(recs, table: Table, spreads: dict | None = None) -> list[str]:
+    recs = select(recs, group=table.groups[0], replan=table.replans[0])
+    return render_lag_grid(recs, table) + [""] + lag_sweep_claims(recs, table, spreads) + ["", "Figure: `lag_sweep.png`."]
+
+
+def render_targets(recs, table: Table, main_recs, spreads: dict | None = None) -> list[str]:
+    """The targets: IntentVLA-mini and the oracle at each lag of ``table`` (the lag sweep's
+    task), then the target lines (``stats.target_claim_list``), which read the main table's
+    records ``main_recs`` too."""
+    recs = select(recs, group=table.groups[0], replan=table.replans[0])
+    claims = target_claim_list(main_recs, TABLES["main"], recs, table, spreads)
+    return render_lag_grid(recs, table) + ["", f"The main table's lines read its {seeds_note(main_recs)}:"] + \
+        [claim.line() for claim in claims]
 
 
 def render_replan(recs, table: Table) -> list[str]:

@@ -71,6 +71,10 @@ TABLES = {
                   groups=("default",), cue_lags=(1,)),
     "window": Table("History window K (paper: K = 8 / 16 / 24)", ("intent_k8", "intent", "intent_k24"),
                     paper="average 39.9 / 45.8 / 43.7; multi-goal 27.8 / 31.3 / 35.9"),
+    # Past the paper's scope, kept where it teaches the limit: at L = 20 only a window of 24
+    # frames reaches the cue (results/window_coverage_opposite_grid.md).
+    "window_reach": Table("History window K past K = 16 (MoveBlockToOppositeGrid at cue lag 20)",
+                          ("intent_k8", "intent", "intent_k24"), groups=("MoveBlockToOppositeGrid",), cue_lags=(20,)),
     "encoder": Table("History encoder (paper: VGGT 45.8 vs V-JEPA 2 38.6)", ("intent_cnn", "intent"),
                      paper="V-JEPA 2 38.6, VGGT 45.8; VGGT ahead in every family"),
     "components": Table("Components (paper: SimplerEnv 65.3 / 64.8 / 69.5 / 72.9)",
@@ -80,10 +84,16 @@ TABLES = {
     "lag_sweep": Table("Success against cue lag (one task)",
                        ("frame", "raw_last4", "raw_uniform", "intent_k8", "intent", "intent_k24"),
                        groups=("MoveBlockToOtherGrid",), cue_lags=(1, 4, 8, 12, 16, 20, 28)),
+    # The project's targets for IntentVLA-mini inside its window's reach (not the paper's claims):
+    # its ceiling, the oracle, at two lags of the lag sweep (the intent jobs are the sweep's), and
+    # the main table's rows (``stats.target_claim_list``).
+    "targets": Table("Targets inside the window's reach: IntentVLA-mini against its ceiling and the baselines",
+                     ("intent", "oracle"), groups=("MoveBlockToOtherGrid",), cue_lags=(8, 12)),
     "replan": Table("P_switch against the replan interval r (each policy trained once, run at every r)",
                     ("frame", "intent"), groups=("default",), cue_lags=(1,), replans=(1, 2, 4, 6)),
 }
 TABLE_ORDER = tuple(TABLES) + ("icc", "p_switch", "efficiency")  # the last three read other tables' jobs
+READS_MAIN = ("targets", "icc", "p_switch")  # tables that read the main table's jobs too
 
 
 @dataclasses.dataclass(frozen=True)

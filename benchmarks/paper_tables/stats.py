@@ -13,7 +13,7 @@ import numpy as np
 
 import toy_env
 
-from .spec import ROWS, Table, group_tasks, reach
+from .spec import ROWS, Table, group_tasks, reach, short
 
 def mean_sd(values) -> tuple[float, float, int]:
     """Mean and sample standard deviation (ddof 1; NaN for one value) of the finite values."""
@@ -302,6 +302,48 @@ def main_claims(records, table: Table, spreads: dict | None = None) -> list[str]
     return [c.line() for c in main_claim_list(records, table, spreads)]
 
 
+TARGET_GAP = 0.08  # the main table: IntentVLA-mini at most this far below the oracle on a family's mean
+LAG_TARGET_GAP = 0.10  # the lag sweep's task: at most this far below the oracle at a lag inside K = 16
+
+
+def target_claim_list(main_recs, main_table: Table, recs, table: Table, spreads: dict | None = None) -> list[Claim]:
+    """The project's targets for IntentVLA-mini where its window covers the cue (every main-table
+    lag lies inside K = 16), weighed like the paper's claims: on the main table within TARGET_GAP
+    of the oracle on each family's mean ('within'), above 4-of-16 on every family, and above
+    both memory banks on the mean (a gap inside the band reads "within noise"); on ``table``'s
+    task, within LAG_TARGET_GAP of the oracle at each of its lags."""
+    spreads = training_spreads(main_recs + recs) if spreads is None else spreads
+    main_recs = [r for r in select(main_recs, cue_lag=main_table.cue_lags[0], replan=main_table.replans[0])
+                 if r["group"] in main_table.groups]
+    families = {g: group_tasks(g) for g in main_table.groups}
+
+    def by_family(row):
+        return {g: claim_side(main_recs, row, tasks, spreads) for g, tasks in families.items()}
+
+    intent, oracle, uniform = by_family("intent"), by_family("oracle"), by_family("raw_uniform")
+    every = list(toy_env.TASKS)
+    i_all, q_bank, g_bank = (claim_side(main_recs, row, every, spreads) for row in ("intent", "memory", "memory_gphi"))
+    tasks = group_tasks(table.groups[0])
+    at = {lag: (claim_side(recs, "intent", tasks, spreads, cue_lag=lag), claim_side(recs, "oracle", tasks, spreads, cue_lag=lag))
+          for lag in table.cue_lags}
+
+    def per_family(a, b):
+        return ", ".join(f"{g} {a[g].mean:.2f} vs {b[g].mean:.2f}" for g in families)
+
+    lags = " and ".join(f"L = {lag}" for lag in table.cue_lags)
+    return [
+        Claim(f"IntentVLA-mini within {TARGET_GAP:.2f} of the oracle on each family's mean",
+              tuple((intent[g], ("within", TARGET_GAP), oracle[g]) for g in families), per_family(intent, oracle), "; "),
+        Claim("IntentVLA-mini above 4-of-16 on every family", tuple((intent[g], ">", uniform[g]) for g in families),
+              per_family(intent, uniform), "; "),
+        Claim("IntentVLA-mini above both memory banks on the mean", ((i_all, ">", q_bank), (i_all, ">", g_bank)),
+              f"{i_all.mean:.2f} vs {q_bank.mean:.2f} (q_psi bank) and {g_bank.mean:.2f} (g_phi bank)", "; "),
+        Claim(f"K = 16 within {LAG_TARGET_GAP:.2f} of the oracle on {', '.join(map(short, tasks))} at {lags}",
+              tuple((a, ("within", LAG_TARGET_GAP), b) for a, b in at.values()),
+              ", ".join(f"L = {lag}: {a.mean:.2f} vs {b.mean:.2f}" for lag, (a, b) in at.items()), "; "),
+    ]
+
+
 def family_claim_of(recs, table: Table, name: str, spreads: dict | None = None) -> Claim:
     """The paper's claim on an ablation table (``family_claim``)."""
     spreads = training_spreads(recs) if spreads is None else spreads
@@ -311,6 +353,8 @@ def family_claim_of(recs, table: Table, name: str, spreads: dict | None = None) 
     m = {row: claim_side(recs, row, sorted(common), spreads, cue_lag=lag) for row in rows}
     claims = {"window": ("K = 16 best on average", lambda: [(m["intent"], ">", m["intent_k8"]),
                                                             (m["intent"], ">", m["intent_k24"])]),
+              "window_reach": ("K = 24 above K = 16 and K = 8 where only 24 frames reach the cue",
+                               lambda: [(m["intent_k24"], ">", m["intent"]), (m["intent_k24"], ">", m["intent_k8"])]),
               "encoder": ("vggt_mini above the cnn encoder", lambda: [(m["intent"], ">", m["intent_cnn"])]),
               "components": ("frame-only ~ current-frame-only < fusion only < full",
                              lambda: [(m["frame"], "~", m["intent_current"]), (m["intent_no_token"], ">", m["intent_current"]),
