@@ -2,14 +2,12 @@
 # The report seeds' re-run, stage by stage in the order the claims need them; every stage
 # resumes from what is stored (finished jobs in records.json; checkpoints every 250 steps under
 # runs/). Run from the project root: PY=.venv/bin/python results/paper_tables_report/run_stages.sh
-# The oracle's lag-sweep cells and the window-reach table come last: their tables join the
-# suite when the others are complete.
 set -u
 PY=${PY:-.venv/bin/python}
 LOG=${LOG:-runs/paper_tables_report.log}
 mkdir -p runs
 COMMON="--seeds 20 21 22 --steps 2000 --workers 2 --threads 1 --out results/paper_tables_report --runs runs/paper_tables_report"
-for stage in "--tables main" "--tables lag_sweep --rows intent" "--tables window components" "--tables lag_sweep"; do
+for stage in "--tables main" "--tables targets" "--tables window window_reach components" "--tables lag_sweep"; do
   echo "=== $(date -u +%FT%TZ) stage: $stage" >> "$LOG"
   $PY -m benchmarks.paper_tables $COMMON $stage >> "$LOG" 2>&1 || echo "stage failed: $stage (rc $?)" >> "$LOG"
 done
