@@ -739,3 +739,17 @@ def test_a_pretraining_read_from_the_stage_cache_trains_the_same_policy_as_one_c
     for other in weights[1:]:
         assert weights[0].keys() == other.keys()
         assert all(torch.equal(weights[0][k], other[k]) for k in weights[0])
+
+
+def test_what_the_page_says_of_the_targets_and_the_window_reach_is_the_spec():
+    """docs/paper_tables.md: 'within 0.08 of the oracle on each family's mean ... within 0.10 of
+    the oracle at L = 8 and at L = 12 ... K = 8 / 16 / 24 on MoveBlockToOppositeGrid at L = 20'."""
+    text = " ".join(docs_text("paper_tables.md").split())
+    targets, reach_table = pt.TABLES["targets"], pt.TABLES["window_reach"]
+    assert f"within {pt.TARGET_GAP:.2f} of the oracle on each family's mean" in text
+    lags = " and at ".join(f"L = {lag}" for lag in targets.cue_lags)
+    assert f"within {pt.LAG_TARGET_GAP:.2f} of the oracle at {lags}" in text
+    assert targets.groups == pt.TABLES["lag_sweep"].groups and set(targets.cue_lags) <= set(pt.TABLES["lag_sweep"].cue_lags)
+    k = " / ".join(str(dict(pt.ROWS[row].model)["history_k"]) for row in reach_table.rows)
+    assert f"K = {k} on {reach_table.groups[0]} at L = {reach_table.cue_lags[0]}" in text
+    assert all(lag <= pt.reach("intent") for lag in targets.cue_lags) and reach_table.cue_lags[0] > pt.reach("intent")
