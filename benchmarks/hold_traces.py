@@ -17,6 +17,8 @@ the table's, whose episodes run as a batch), and measures two things per episode
             expert's count is exactly L (checked at every lag).
 
     python -m benchmarks.hold_traces --seed 10 [--episodes 50] [--runs runs/paper_tables] [--out FILE.md]
+    python -m benchmarks.hold_traces --seed 20 --results results/paper_tables_report --steps 2000 \
+        --runs runs/paper_tables_report        # the report seeds' re-run
 
 It prints one markdown table, row by lag: the median dwell, the median still stretch and the
 success of the traced episodes. The expert's row comes first, traced on the same episodes. The
@@ -120,12 +122,17 @@ def cell(got: dict | None) -> str:
 def main(argv=None) -> None:
     ap = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seed", type=cli_checks.int_range(0, 999, "the suite's: 10, 11, 12"), default=10,
+    ap.add_argument("--seed", type=cli_checks.int_range(0, 999, "a suite seed: 20, 21, 22 (10, 11, 12 under the first recipe)"), default=10,
                     help="the suite seed whose lag-sweep jobs to trace")
     ap.add_argument("--episodes", type=cli_checks.int_range(1), default=50,
                     help="held-out episodes per job (as the suite's)")
     ap.add_argument("--runs", default=None,
                     help="the suite's run folders, as paper_tables --runs (default: runs/paper_tables in the project)")
+    ap.add_argument("--results", default=None,
+                    help="the suite's results folder, as paper_tables --out, whose keys name the trainings "
+                         "(default: results/paper_tables in the project)")
+    ap.add_argument("--steps", type=cli_checks.int_range(1), default=1000,
+                    help="the suite's training steps, as paper_tables --steps (part of each training's key)")
     ap.add_argument("--threads", type=cli_checks.int_range(1), default=1, help="torch threads")
     ap.add_argument("--out", default=None,
                     help="markdown file for the table (default: runs/hold_traces/hold_traces_seed<seed>.md in "
@@ -136,9 +143,10 @@ def main(argv=None) -> None:
     out = cli_checks.check_output(args.out or cli_checks.project_path("runs", "hold_traces",
                                                                       f"hold_traces_seed{args.seed}.md"), ("md",))
     torch.set_num_threads(args.threads)
-    # the suite's own sizes (its default steps and episodes), for the keys of its trainings
-    suite = paper_tables.Suite(os.path.join(paper_tables.jobs.ROOT, "results", "paper_tables"), args.runs,
-                               steps=1000, episodes=50, threads=1)
+    # the suite's own sizes (its steps and episodes), for the keys of its trainings
+    results = args.results or cli_checks.project_path("results", "paper_tables")
+    cli_checks.check_folder(results, "--results", "the --out folder of benchmarks/paper_tables.py")
+    suite = paper_tables.Suite(results, args.runs, steps=args.steps, episodes=50, threads=1)
     table = paper_tables.TABLES["lag_sweep"]
     jobs = paper_tables.jobs_of(table, [args.seed])
     if not any(paper_tables.trained_policy_dir(job, suite) for job in jobs):
