@@ -123,7 +123,7 @@ def main(argv=None) -> None:
     ap = cli_checks.ArgumentParser(description=__doc__.split("\n\n")[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", default=10,
-                    type=cli_checks.int_range(0, 999, "a suite seed: 20, 21, 22 (10, 11, 12 under the first recipe)"),
+                    type=cli_checks.int_range(0, 999, "a suite seed: 20, 21, 22; 10, 11, 12 under the first recipe"),
                     help="the suite seed whose lag-sweep jobs to trace")
     ap.add_argument("--episodes", type=cli_checks.int_range(1), default=50,
                     help="held-out episodes per job (as the suite's)")
