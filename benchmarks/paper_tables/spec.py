@@ -15,7 +15,11 @@ import train_toy
 from .fingerprint import SIZES
 
 # Seeds 0-4 served to develop the default job and its recipe, 5-9 to report its seed table (docs/results.md):
-# the suite runs on seeds nobody tuned anything on.
+# the suite runs on seeds nobody tuned anything on. The roster since: 10-12 the suite's first recipe
+# (its committed tables, now history), 13-14 the noise checks (docs/noise.md), 15-16 the history
+# reader's development (docs/history_reader.md), 20-22 the report seeds of today's recipe
+# (results/paper_tables_report), 29 the probes' demos (benchmarks/probe_history.py); 17 and 30 and
+# above are kept for independent checks: nothing trains or tunes on them.
 SUITE_SEEDS = (10, 11, 12)
 
 
