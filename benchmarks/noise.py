@@ -226,6 +226,11 @@ def jobs_minutes(jobs_: list, costs: dict, episodes: int) -> float:
     return total
 
 
+def untimed_jobs(costs: dict) -> list:
+    """The jobs of one seed of every table whose row and group have no committed time yet."""
+    return [j for j in spec.jobs_to_run(spec.TABLES, [0]) if (j.row, j.group) not in costs]
+
+
 def suite_minutes(costs: dict, episodes: int) -> float:
     """Minutes of jobs one seed of every table costs (a job two tables share counted once; the
     jobs without a committed time left out: ``jobs_minutes``)."""
@@ -384,6 +389,7 @@ def render_sizes(records: list[dict], spreads: dict) -> list[str]:
     pooled = spreads.get(None)
     out: list[str] = []
     costs = job_costs(records)
+    untimed = untimed_jobs(costs)
     fixed = float(np.median([v[0] for v in costs.values()])) if costs else float("nan")
     per_ep = float(np.median([v[1] for v in costs.values()])) if costs else float("nan")
     best_e = math.sqrt(fixed / ((pooled or float("nan")) * per_ep)) if pooled and per_ep else float("nan")
@@ -431,8 +437,9 @@ def render_sizes(records: list[dict], spreads: dict) -> list[str]:
                 "seed where the task average has 8: " + ("; ".join(beyond) if beyond else "none") + ". They stay "
                 "within noise at this scale unless their gap is large.",
                 "", f"The suite's default `--seeds` stays the three committed ones: {chosen} seeds of every table "
-                f"would be {chosen * suite_minutes(costs, SET_EPISODES) / 60:.0f} hours of jobs on one core (a report "
-                f"run passes its seeds: `--seeds` with {chosen} of them).", ""]
+                f"would be {chosen * suite_minutes(costs, SET_EPISODES) / 60:.0f} hours of jobs on one core"
+                + (f", leaving out the {len(untimed)} jobs a seed that have no committed time yet" if untimed else "")
+                + f" (a report run passes its seeds: `--seeds` with {chosen} of them).", ""]
         out += [f"Projected at {chosen} seeds ({SET_EPISODES} episodes), the means held where they are (a "
                 "projection, not a measurement: a re-run moves the means too):", ""]
         moved = 0

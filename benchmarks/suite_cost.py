@@ -72,6 +72,9 @@ def main(argv=None) -> None:
     records = json.load(open(os.path.join(RESULTS, "records.json")))
     parts = job_parts(seconds, records)
     jobs = [j for j in spec.jobs_to_run({t: spec.TABLES[t] for t in args.tables}, args.seeds) if j in parts]
+    if not jobs:
+        ap.error(f"--tables {' '.join(args.tables)} --seeds {' '.join(map(str, args.seeds))}: no job has a committed "
+                 f"time in {RESULTS}; accepted: tables and seeds the committed records ran")
     rest = {j: parts[j][0] - parts[j][1] - parts[j][2] for j in parts}
     # the split into stages from the suite's own seeds' jobs (extra seeds run for other checks
     # may have run beside other work, and a median should not move with them)
@@ -104,8 +107,10 @@ def main(argv=None) -> None:
     loads = [0.0] * args.workers
     for u in units:  # longest first, each to the least loaded worker
         loads[loads.index(min(loads))] += u
-    timed = [t for t in args.tables if any(j in parts for j in spec.jobs_of(spec.TABLES[t], args.seeds))]
-    print(f"{len(jobs)} jobs with committed times ({', '.join(timed)}; seeds {args.seeds})")
+    timed = [t for t in args.tables if all(j in parts for j in spec.jobs_of(spec.TABLES[t], args.seeds))]
+    partly = [t for t in args.tables if t not in timed and any(j in parts for j in spec.jobs_of(spec.TABLES[t], args.seeds))]
+    print(f"{len(jobs)} jobs with committed times ({', '.join(timed)}{'; partly: ' + ', '.join(partly) if partly else ''}"
+          f"; seeds {args.seeds})")
     print(f"per job: rest without g_phi {q_only:.0f} s (q_psi ~{q_psi:.0f} s of it), with g_phi {both:.0f} s "
           f"(g_phi ~{g_phi:.0f} s)")
     print(f"distinct q_psi pretrainings {len(q_keys)}, g_phi pretrainings {len(g_keys)}, trainings "

@@ -127,12 +127,18 @@ def test_the_targets_weigh_intentvla_mini_against_its_ceiling_and_the_baselines(
     assert len(lines) == 4
     assert "**reproduces**" in lines["- IntentVLA-mini within 0.08 of the oracle on each family's mean"]
     assert "**reproduces**" in lines["- IntentVLA-mini above 4-of-16 on every family"]
-    assert "0.85 vs 0.20 (q_psi bank) and 0.25 (g_phi bank)" in lines["- IntentVLA-mini above both memory banks on the mean"]
+    assert "0.85 vs 0.20 (q_psi bank), 0.85 vs 0.25 (g_phi bank)" in lines["- IntentVLA-mini above both memory banks on the mean"]
     lag_line = lines["- K = 16 within 0.10 of the oracle on MoveBlockToOtherGrid at L = 8 and L = 12"]
     assert "**does NOT reproduce**" in lag_line and "L = 8: 0.86 vs 0.90, L = 12: 0.60 vs 0.90" in lag_line
     assert "| IntentVLA-mini (K = 16) | 0.86 ± 0.00 | 0.60 ± 0.00 |" in section
     assert all("not measured yet" in line for line in pt.table_section("targets", pt.TABLES["targets"], [], {})
                if line.startswith("- "))
+    # partly run: each relation pairs its rows on the (seed, task) cells both ran
+    partial = [r for r in records if not (r["row"] == "oracle" and (r["seed"] != 20 or r["group"] != "bimanual"))]
+    partial += [record("intent", "IntentVLAMini/HandOverRoller-v0", 23, 0.0, group="bimanual")]  # no oracle beside it
+    line = next(c.line() for c in pt.target_claim_list(partial, pt.TABLES["main"], [], pt.TABLES["targets"])
+                if c.words.startswith("IntentVLA-mini within"))
+    assert "bimanual 0.85 vs 0.90" in line and "back_and_forth nan vs nan" in line
     reach = pt.family_claim(
         [{**record(row, "IntentVLAMini/MoveBlockToOppositeGrid-v0", s, v, group="MoveBlockToOppositeGrid"), "cue_lag": 20}
          for row, v in (("intent_k8", 0.3), ("intent", 0.35), ("intent_k24", 0.8)) for s in (20, 21, 22)],
@@ -332,6 +338,9 @@ def test_fast_mode_runs_every_table_and_a_second_run_reruns_nothing(tmp_path, mo
                     "Success against cue lag", "trained once, run at every r", "ICC-L2", "P_switch by M",
                     "Inference efficiency", "past K = 16", "Targets inside the window's reach"):
         assert heading in text, heading
+    targets = [line for line in text.splitlines() if line.startswith("- IntentVLA-mini within 0.08 of the oracle")
+               or line.startswith("- IntentVLA-mini above both memory banks")]
+    assert len(targets) == 2 and not any("not measured yet" in line for line in targets)  # they read --fast's main
     records = json.load(open(os.path.join(out, "records.json")))
     assert {r["row"] for r in records} == {name for t in pt.TABLES.values() for name in t.rows}
     assert {r["replan"] for r in records} == {4, 6}

@@ -80,7 +80,7 @@ def main(argv=None) -> None:
     tables = {n: TABLES[n] for n in args.tables if n in TABLES}
     if any(name in args.tables for name in READS_MAIN) and "main" not in tables:
         tables["main"] = TABLES["main"]  # they read its jobs
-    if args.fast:  # one short task for every table (so tables share jobs), one lag, two intervals
+    if args.fast:  # one short task for every table (so most tables share jobs), one lag, two intervals
         tables = {n: dataclasses.replace(t, groups=(FAST_GROUP,), cue_lags=t.cue_lags[:1], replans=t.replans[-2:])
                   for n, t in tables.items()}
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.workers)

@@ -62,7 +62,7 @@ def render(records: list[dict], efficiency: list[dict] | None, tables: dict, nam
            spread_note(spreads), ""]
     for name in names:
         if name not in ("icc", "p_switch", "efficiency"):
-            out += table_section(name, tables[name], records, spreads) + [""]
+            out += table_section(name, tables[name], records, spreads, tables.get("main")) + [""]
     main_recs = table_records(records, tables["main"])[0] if "main" in tables else records
     if "icc" in names:  # both read the main table's jobs, on its complete seeds
         out += render_icc(main_recs) + [""]
@@ -73,10 +73,10 @@ def render(records: list[dict], efficiency: list[dict] | None, tables: dict, nam
     return "\n".join(out)
 
 
-def table_section(name: str, table: Table, records, spreads: dict) -> list[str]:
+def table_section(name: str, table: Table, records, spreads: dict, main: Table | None = None) -> list[str]:
     """One table's section of ``tables.md``: its title, the paper's numbers, a note where it is
     partly run, its cells and its claim lines, from ``records`` (those that count; the targets
-    also read the main table's)."""
+    also read the main table's, ``main``: the suite's unless given, e.g. --fast's)."""
     recs, partly = table_records(records, table)
     out = [f"## {table.title}", ""] + ([f"Paper: {table.paper}.", ""] if table.paper else []) + partly
     if name == "lag_sweep":
@@ -84,7 +84,8 @@ def table_section(name: str, table: Table, records, spreads: dict) -> list[str]:
     if name == "replan":
         return out + render_replan(recs, table)
     if name == "targets":
-        return out + render_targets(recs, table, table_records(records, TABLES["main"])[0], spreads)
+        main = main or TABLES["main"]
+        return out + render_targets(recs, table, table_records(records, main)[0], main, spreads)
     out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
     if name == "main":
         return out + ["", "Per task:", ""] + render_grid(recs, table, by_task=True) + [""] + \
@@ -132,14 +133,14 @@ def render_lag_sweep(recs, table: Table, spreads: dict | None = None) -> list[st
     return render_lag_grid(recs, table) + [""] + lag_sweep_claims(recs, table, spreads) + ["", "Figure: `lag_sweep.png`."]
 
 
-def render_targets(recs, table: Table, main_recs, spreads: dict | None = None) -> list[str]:
+def render_targets(recs, table: Table, main_recs, main: Table, spreads: dict | None = None) -> list[str]:
     """The targets: IntentVLA-mini and the oracle at each lag of ``table`` (the lag sweep's
-    task), then the target lines (``stats.target_claim_list``), which read the main table's
-    records ``main_recs`` too."""
+    task), then the target lines (``stats.target_claim_list``), which read the records
+    ``main_recs`` of the main table ``main`` too."""
     recs = select(recs, group=table.groups[0], replan=table.replans[0])
-    claims = target_claim_list(main_recs, TABLES["main"], recs, table, spreads)
-    return render_lag_grid(recs, table) + ["", f"The main table's lines read its {seeds_note(main_recs)}:"] + \
-        [claim.line() for claim in claims]
+    claims = target_claim_list(main_recs, main, recs, table, spreads)
+    return render_lag_grid(recs, table) + ["", f"The first three lines read the main table's {seeds_note(main_recs)}, "
+                                              f"the last this table's {seeds_note(recs)}:"] + [c.line() for c in claims]
 
 
 def render_replan(recs, table: Table) -> list[str]:

@@ -302,6 +302,15 @@ def main_claims(records, table: Table, spreads: dict | None = None) -> list[str]
     return [c.line() for c in main_claim_list(records, table, spreads)]
 
 
+def paired_sides(recs, rows, tasks, spreads: dict | None = None) -> list[Side]:
+    """One ``claim_side`` per row of ``rows``, each over only the (seed, task) cells of ``tasks``
+    that every one of the rows ran."""
+    cells = set.intersection(*[{(r["seed"], r["task"]) for r in select(recs, row=row) if r["task"] in tasks}
+                               for row in rows])
+    kept = [r for r in recs if (r["seed"], r["task"]) in cells]
+    return [claim_side(kept, row, tasks, spreads) for row in rows]
+
+
 TARGET_GAP = 0.08  # the main table: IntentVLA-mini at most this far below the oracle on a family's mean
 LAG_TARGET_GAP = 0.10  # the lag sweep's task: at most this far below the oracle at a lag inside K = 16
 
@@ -311,33 +320,31 @@ def target_claim_list(main_recs, main_table: Table, recs, table: Table, spreads:
     lag lies inside K = 16), weighed like the paper's claims: on the main table within TARGET_GAP
     of the oracle on each family's mean ('within'), above 4-of-16 on every family, and above
     both memory banks on the mean (a gap inside the band reads "within noise"); on ``table``'s
-    task, within LAG_TARGET_GAP of the oracle at each of its lags."""
+    task, within LAG_TARGET_GAP of the oracle at each of its lags. Each relation compares its
+    rows on the (seed, task) cells that all of them ran (``paired_sides``), so that a partly run
+    table never sets one row's mean against another's over other tasks or seeds."""
     spreads = training_spreads(main_recs + recs) if spreads is None else spreads
     main_recs = [r for r in select(main_recs, cue_lag=main_table.cue_lags[0], replan=main_table.replans[0])
                  if r["group"] in main_table.groups]
     families = {g: group_tasks(g) for g in main_table.groups}
-
-    def by_family(row):
-        return {g: claim_side(main_recs, row, tasks, spreads) for g, tasks in families.items()}
-
-    intent, oracle, uniform = by_family("intent"), by_family("oracle"), by_family("raw_uniform")
-    every = list(toy_env.TASKS)
-    i_all, q_bank, g_bank = (claim_side(main_recs, row, every, spreads) for row in ("intent", "memory", "memory_gphi"))
+    against_oracle = {g: paired_sides(main_recs, ("intent", "oracle"), tasks, spreads) for g, tasks in families.items()}
+    against_uniform = {g: paired_sides(main_recs, ("intent", "raw_uniform"), tasks, spreads) for g, tasks in families.items()}
+    i_q, q_bank = paired_sides(main_recs, ("intent", "memory"), list(toy_env.TASKS), spreads)
+    i_g, g_bank = paired_sides(main_recs, ("intent", "memory_gphi"), list(toy_env.TASKS), spreads)
     tasks = group_tasks(table.groups[0])
-    at = {lag: (claim_side(recs, "intent", tasks, spreads, cue_lag=lag), claim_side(recs, "oracle", tasks, spreads, cue_lag=lag))
-          for lag in table.cue_lags}
+    at = {lag: paired_sides(select(recs, cue_lag=lag), ("intent", "oracle"), tasks, spreads) for lag in table.cue_lags}
 
-    def per_family(a, b):
-        return ", ".join(f"{g} {a[g].mean:.2f} vs {b[g].mean:.2f}" for g in families)
+    def per_family(sides):
+        return ", ".join(f"{g} {a.mean:.2f} vs {b.mean:.2f}" for g, (a, b) in sides.items())
 
     lags = " and ".join(f"L = {lag}" for lag in table.cue_lags)
     return [
         Claim(f"IntentVLA-mini within {TARGET_GAP:.2f} of the oracle on each family's mean",
-              tuple((intent[g], ("within", TARGET_GAP), oracle[g]) for g in families), per_family(intent, oracle), "; "),
-        Claim("IntentVLA-mini above 4-of-16 on every family", tuple((intent[g], ">", uniform[g]) for g in families),
-              per_family(intent, uniform), "; "),
-        Claim("IntentVLA-mini above both memory banks on the mean", ((i_all, ">", q_bank), (i_all, ">", g_bank)),
-              f"{i_all.mean:.2f} vs {q_bank.mean:.2f} (q_psi bank) and {g_bank.mean:.2f} (g_phi bank)", "; "),
+              tuple((a, ("within", TARGET_GAP), b) for a, b in against_oracle.values()), per_family(against_oracle), "; "),
+        Claim("IntentVLA-mini above 4-of-16 on every family", tuple((a, ">", b) for a, b in against_uniform.values()),
+              per_family(against_uniform), "; "),
+        Claim("IntentVLA-mini above both memory banks on the mean", ((i_q, ">", q_bank), (i_g, ">", g_bank)),
+              f"{i_q.mean:.2f} vs {q_bank.mean:.2f} (q_psi bank), {i_g.mean:.2f} vs {g_bank.mean:.2f} (g_phi bank)", "; "),
         Claim(f"K = 16 within {LAG_TARGET_GAP:.2f} of the oracle on {', '.join(map(short, tasks))} at {lags}",
               tuple((a, ("within", LAG_TARGET_GAP), b) for a, b in at.values()),
               ", ".join(f"L = {lag}: {a.mean:.2f} vs {b.mean:.2f}" for lag, (a, b) in at.items()), "; "),
