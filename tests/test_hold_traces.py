@@ -1,10 +1,15 @@
 """Tests of benchmarks/hold_traces.py: what its two measures count, on made-up steps and on the
 expert (whose hold is the cue lag), and its refusal of bad input."""
+import os
+import shutil
+
 import numpy as np
 import pytest
 
 import toy_env
 from benchmarks import hold_traces as ht
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def steps_of(positions, holding=True):
@@ -42,7 +47,8 @@ def test_the_experts_still_stretch_is_the_cue_lag_and_its_dwell_adds_the_way_in_
 @pytest.mark.parametrize("argv, message", [
     (["--episodes", "0"], "argument --episodes: '0'; accepted: an integer >= 1"),
     (["--threads", "0"], "argument --threads: '0'; accepted: an integer >= 1"),
-    (["--seed", "1000"], "argument --seed: '1000'; accepted: an integer in [0, 999] (the suite's: 10, 11, 12)"),
+    (["--seed", "1000"], "argument --seed: '1000'; accepted: an integer in [0, 999] (a suite seed: 20, 21, 22; "
+                         "10, 11, 12 under the first recipe)"),
 ])
 def test_bad_input_is_refused_with_what_is_accepted(capsys, argv, message):
     with pytest.raises(SystemExit):
@@ -51,6 +57,11 @@ def test_bad_input_is_refused_with_what_is_accepted(capsys, argv, message):
 
 
 def test_a_runs_folder_without_finished_jobs_is_refused(capsys, tmp_path):
+    """Into a results folder of its own (a copy of the report re-run's ledger): the keys it
+    looks the trainings up by may need fingerprinting, which must not write a committed file."""
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    results.mkdir(), runs.mkdir()
+    shutil.copy(os.path.join(ROOT, "results", "paper_tables_report", "fingerprints.json"), results)
     with pytest.raises(SystemExit):
-        ht.main(["--runs", str(tmp_path), "--episodes", "1"])
-    assert f"no lag-sweep job of seed 10 under --runs={tmp_path} has finished" in capsys.readouterr().err
+        ht.main(["--runs", str(runs), "--results", str(results), "--steps", "2000", "--seed", "20", "--episodes", "1"])
+    assert f"no lag-sweep job of seed 20 under --runs={runs} has finished" in capsys.readouterr().err
