@@ -116,9 +116,9 @@ def spread_note(spreads: dict) -> str:
 
 
 def render_lag_grid(recs, table: Table) -> list[str]:
-    """Success per row (lines) and cue lag (columns) on a table of one group."""
+    """Success per row (lines) and cue lag (columns) on a table of one group, from ``recs``
+    already selected to its group and r (the callers' claims read the same selection)."""
     tasks = group_tasks(table.groups[0])
-    recs = select(recs, group=table.groups[0], replan=table.replans[0])
     lines = [f"Success on {', '.join(short(t) for t in tasks)} ({seeds_note(recs)}):", "",
              "| row | " + " | ".join(f"lag {lag}" for lag in table.cue_lags) + " |",
              "|" + " --- |" * (len(table.cue_lags) + 1)]
