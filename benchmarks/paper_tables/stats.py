@@ -267,29 +267,28 @@ class Claim:
 
 
 def main_claim_list(records, table: Table, spreads: dict | None = None) -> list[Claim]:
-    """The paper's claims on the main table (``main_claims``)."""
+    """The paper's claims on the main table (``main_claims``). Each relation compares its rows on
+    the (seed, task) cells that all of them ran (``paired_sides``), as the targets do."""
     spreads = training_spreads(records) if spreads is None else spreads
     recs = [r for r in select(records, cue_lag=table.cue_lags[0], replan=table.replans[0]) if r["group"] in table.groups]
     lagged = [t for t, s in toy_env.TASKS.items() if s.benchmark_cue_lag > 4]
     transient = [t for t, s in toy_env.TASKS.items() if s.family == "multi_goal"]
+    every = list(toy_env.TASKS)
 
-    def m(row, tasks=None):
-        return claim_side(recs, row, list(toy_env.TASKS) if tasks is None else tasks, spreads)
-
-    f, l4, u = m("frame", lagged), m("raw_last4", lagged), m("raw_uniform", lagged)
-    i, ut = m("intent", transient), m("raw_uniform", transient)
-    means = {row: m(row) for row in table.rows}
-    o = means.pop("oracle")
+    f, l4 = paired_sides(recs, ("frame", "raw_last4"), lagged, spreads)
+    u, l4u = paired_sides(recs, ("raw_uniform", "raw_last4"), lagged, spreads)
+    i, ut = paired_sides(recs, ("intent", "raw_uniform"), transient, spreads)
+    means = {row: claim_side(recs, row, every, spreads) for row in table.rows if row != "oracle"}
     best = max(means, key=lambda k: means[k].mean if math.isfinite(means[k].mean) else -1)
-    nan = Side((), 0, 0)
-    mem, i_all, fr = means.get("memory", nan), means.get("intent", nan), means.get("frame", nan)
+    o, b = paired_sides(recs, ("oracle", best), every, spreads)
+    fr, mem, i_all = paired_sides(recs, ("frame", "memory", "intent"), every, spreads)
     return [
         Claim("frame-only and last-4 within noise where the cue lag exceeds 4", ((f, "~", l4),),
               f"{f.mean:.2f} vs {l4.mean:.2f}"),
-        Claim("4-of-16 above last-4 on the lagged tasks", ((u, ">", l4),), f"{u.mean:.2f} vs {l4.mean:.2f}"),
+        Claim("4-of-16 above last-4 on the lagged tasks", ((u, ">", l4u),), f"{u.mean:.2f} vs {l4u.mean:.2f}"),
         Claim("IntentVLA-mini above 4-of-16 on the transient-cue tasks", ((i, ">", ut),), f"{i.mean:.2f} vs {ut.mean:.2f}"),
-        Claim("oracle at or above every other row", ((o, ">=", means[best]),),
-              f"oracle {o.mean:.2f}, best other {ROWS[best].label} {means[best].mean:.2f}"),
+        Claim("oracle at or above every other row", ((o, ">=", b),),
+              f"oracle {o.mean:.2f}, best other {ROWS[best].label} {b.mean:.2f}"),
         Claim("frame-only < MemoryVLA-style bank < IntentVLA-mini", ((mem, ">", fr), (i_all, ">", mem)),
               f"{fr.mean:.2f} < {mem.mean:.2f} < {i_all.mean:.2f}"),
     ]
