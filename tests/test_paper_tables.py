@@ -109,6 +109,12 @@ def test_claims_say_reproduces_or_not_with_the_numbers():
     oracle_line = next(line for line in pt.main_claims(records, pt.TABLES["main"]) if line.startswith("- oracle"))
     assert "**does NOT reproduce**" in oracle_line and "oracle 0.50" in oracle_line and "0.60" in oracle_line
     assert "not measured yet" in pt.main_claims([], pt.TABLES["main"])[0]
+    # partly run: a relation reads only the (seed, task) cells all its rows ran, so frame-only's
+    # other families (here 0.9, far from last-4) do not enter the tie of frame-only and last-4
+    partial = [r if r["row"] != "frame" or r["group"] == "back_and_forth" else {**r, "success_rate": 0.9}
+               for r in records if r["row"] != "raw_last4" or r["group"] == "back_and_forth"]
+    tie = pt.main_claims(partial, pt.TABLES["main"])[0]
+    assert "**reproduces**" in tie and "(0.10 vs 0.12" in tie, tie
 
 
 def test_the_targets_weigh_intentvla_mini_against_its_ceiling_and_the_baselines():
