@@ -97,11 +97,13 @@ def seed_table(table: dict) -> list[str]:
 def held_out_table(table: dict) -> list[str]:
     seeds = table["seeds"]
     lines = [f"| policy | held-out flow loss at the end, seeds {' / '.join(map(str, seeds))} |", "|---|---|"]
-    for policy in ("intent", "oracle"):
+    for policy in ("intent", "oracle", "frame"):
         by_seed = {r["seed"]: r["held_out_loss"] for r in table["held_out_loss"] if r["policy"] == policy}
-        lines.append(f"| {policy} | {' / '.join(f'{by_seed[s]:.3f}' for s in seeds)} |")
-    frame = table["held_out_loss_frame_range"]
-    lines.append(f"| frame | {frame['low']:.2f}-{frame['high']:.2f} (range over the seeds) |")
+        if by_seed:
+            lines.append(f"| {policy} | {' / '.join(f'{by_seed[s]:.3f}' for s in seeds)} |")
+    if "held_out_loss_frame_range" in table:  # a transcribed table kept frame-only's as a range only
+        frame = table["held_out_loss_frame_range"]
+        lines.append(f"| frame | {frame['low']:.2f}-{frame['high']:.2f} (range over the seeds) |")
     return lines
 
 
@@ -147,6 +149,13 @@ def development_tables(dev: dict) -> list[str]:
     return lines
 
 
+def provenance(records: dict) -> str:
+    """' Source: ...' of transcribed records, ' Collected by `...`.' of collected ones."""
+    if "source" in records:
+        return f" Source: {records['source'].split(', made by')[0]}."
+    return f" Collected by `{records['collected_by']}`." if "collected_by" in records else ""
+
+
 def tables_md(job: dict, table: dict, dev: dict) -> str:
     cmd = job["command"]
     parts = [
@@ -162,13 +171,13 @@ def tables_md(job: dict, table: dict, dev: dict) -> str:
         + ", ".join(f"`{c}`" for c in job["ablation_commands"])
         + ". ICC-L2 and P_switch inside the ambiguity windows; pairs = consecutive in-window decisions "
           f"in the {default_rows(job)[('frame', TASKS[0])]['n_episodes']} episodes per task."
-        + (f" Source: {job['source'].split(', made by')[0]}." if "source" in job else ""),
+        + provenance(job),
         "",
         *default_table(job),
         "",
         "## Over the report seeds",
         "",
-        f"`{table['command']}`. Source: {table['source'].split(', made by')[0]}.",
+        f"`{table['command']}`." + provenance(table),
         "",
         *seed_table(table),
         "",
