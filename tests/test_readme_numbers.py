@@ -5,7 +5,8 @@ cores).
     .venv/bin/python -m pytest -m slow tests/test_readme_numbers.py
 
 The records are results/default_job/records.json (made by running the default job) and
-results/seed_table/records.json (transcribed, each record naming the command that made it);
+results/seed_table/records.json (collected from one run per seed by results/collect.py, each
+record naming the command that made it);
 the README and docs/results_tables.md render them (tests/test_results_tables.py). Training is
 deterministic for a seed on one machine; the tolerance covers other thread counts and CPUs
 (kernels sum in other orders, and a closed loop amplifies tiny differences)."""
@@ -100,9 +101,10 @@ def test_the_seed_table_records_are_readable_and_say_where_they_come_from():
     assert set(rows) == {(p, t) for p in ("frame", "intent", "oracle") for t in TASKS}
     with open(SEED_TABLE) as f:
         table = json.load(f)
+    assert table["collected_by"].startswith("python results/collect.py seed-table ")
     for r in table["records"]:
-        assert r["source"].startswith("transcribed from the README seed table, made by ")
         assert f"--seed {r['seed']}" in r["command"] and "--policies frame,intent,oracle" in r["command"]
+        assert r["n_episodes"] == 50 and r["code_version"], r
 
 
 # The oracle is given what the history can only infer, so it should lose nothing against
@@ -113,30 +115,28 @@ ORACLE_LOSS_SLACK = 0.02
 ORACLE_SUCCESS_SLACK = 0.06
 
 
-def test_the_recorded_seed_table_keeps_the_oracle_a_ceiling():
+def test_what_the_docs_say_of_the_recorded_seed_table_is_the_records():
     """What docs/results.md says of the recorded seeds, from the records."""
     seeds, rows = seed_table()
     with open(SEED_TABLE) as f:
         table = json.load(f)
     loss = {(r["policy"], r["seed"]): r["held_out_loss"] for r in table["held_out_loss"]}
-    frame_low = table["held_out_loss_frame_range"]["low"]
+    frame_low = min(loss[("frame", seed)] for seed in seeds)
     for i, seed in enumerate(seeds):
-        assert loss[("oracle", seed)] <= loss[("intent", seed)] < frame_low  # below IntentVLA-mini's on every seed
-        for task in TASKS:
-            best = max(rows[(p, task)]["success_rate"][i] for p in ("frame", "intent"))
-            assert rows[("oracle", task)]["success_rate"][i] >= best - ORACLE_SUCCESS_SLACK - 1e-9, (seed, task)
-    # "misses on seed 5" and "reaches 85% on both tasks on seeds 6-9"; "below it on
-    # MoveBlockToOtherGrid on seeds 7, 8 and 9"
-    reach = [all(rows[("intent", t)]["success_rate"][i] >= 0.85 for t in TASKS) for i in range(len(seeds))]
-    assert [s for s, ok in zip(seeds, reach) if not ok] == [5]
-    below = [s for i, s in enumerate(seeds) if rows[("oracle", TASKS[1])]["success_rate"][i]
-             < rows[("intent", TASKS[1])]["success_rate"][i]]
-    assert below == [7, 8, 9]
-    gaps = {round(50 * (rows[("intent", TASKS[1])]["success_rate"][seeds.index(s)]
-                        - rows[("oracle", TASKS[1])]["success_rate"][seeds.index(s)])) for s in below}
-    assert gaps <= {2, 3}  # "2-3 episodes in 50"
-    assert all(rows[("oracle", TASKS[0])]["success_rate"][i] >= rows[("intent", TASKS[0])]["success_rate"][i]
-               for i in range(len(seeds)))
+        assert loss[("intent", seed)] < frame_low and loss[("oracle", seed)] < frame_low
+    # "below IntentVLA-mini's on every seed but 7"
+    assert [s for s in seeds if loss[("oracle", s)] > loss[("intent", s)]] == [7]
+    # "misses on seeds 5 and 6 (seed 5 on both tasks, seed 6 on MoveBlockOutAndBack)"
+    misses = {s: [t for t in TASKS if rows[("intent", t)]["success_rate"][i] < 0.85] for i, s in enumerate(seeds)}
+    assert {s: t for s, t in misses.items() if t} == {5: list(TASKS), 6: [TASKS[0]]}
+    # "at or above IntentVLA-mini on both tasks on seeds 5 and 7 only: on MoveBlockOutAndBack it
+    # falls below it on seed 8 by 7 episodes in 50 ... and on seed 9 by 1; on
+    # MoveBlockToOtherGrid on seeds 6 and 8 by 2"
+    below = {t: {s: round(50 * (rows[("intent", t)]["success_rate"][i] - rows[("oracle", t)]["success_rate"][i]))
+                 for i, s in enumerate(seeds)} for t in TASKS}
+    assert {t: {s: g for s, g in gaps.items() if g > 0} for t, gaps in below.items()} == \
+        {TASKS[0]: {8: 7, 9: 1}, TASKS[1]: {6: 2, 8: 2}}
+    assert max(below[TASKS[0]].values()) > round(50 * ORACLE_SUCCESS_SLACK)  # "beyond the 3 the slow test allows"
     for i in range(len(seeds)):  # frame-only's P_switch within 0.15 of 1 - 1/M on every seed
         for t in TASKS:
             assert abs(rows[("frame", t)]["p_switch_model"][i] - 0.5) <= 0.15
