@@ -22,7 +22,6 @@ already holds records). Readers read the top level only.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -37,8 +36,8 @@ ABLATIONS = {"shuffle": f"{DEFAULT_COMMAND} --eval-only --history-ablation shuff
              "blank": f"{DEFAULT_COMMAND} --eval-only --history-ablation blank"}
 SEED_COMMAND = "python train_toy.py --policies frame,intent,oracle --seed {seed} --out runs/seed{seed} --no-figures"
 SEED_POLICIES = ("frame", "intent", "oracle")
-MACHINE = ("this project's 2-core machine, shared with other processes while it ran: train_seconds and eval_seconds "
-           "are slower than on a quiet machine; the other fields do not depend on the load")
+MACHINE = ("this project's 2-core machine: train_seconds and eval_seconds depend on what else ran beside it, "
+           "the other fields do not")
 
 
 def results_of(run: str, suffix: str = "") -> list[dict]:
