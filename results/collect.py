@@ -21,12 +21,12 @@ already holds records). Readers read the top level only.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+import cli_checks  # noqa: E402
 import run_utils  # noqa: E402
 
 DEFAULT_JOB = os.path.join(HERE, "default_job", "records.json")
@@ -100,8 +100,9 @@ def with_earlier(path: str, new: dict, why: str | None) -> dict:
     return dict(new, earlier=earlier + [dict(old, no_longer_counts=why)])
 
 
+@cli_checks.command
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description="Collect the default job's or the seed table's run folders into "
+    ap = cli_checks.ArgumentParser(description="Collect the default job's or the seed table's run folders into "
                                              "their records (results/default_job, results/seed_table).")
     ap.add_argument("table", choices=("default-job", "seed-table"), help="which records to write")
     ap.add_argument("runs", nargs="+", help="run folders of train_toy.py: the default job's one, or one per seed")
