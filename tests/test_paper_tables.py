@@ -580,8 +580,9 @@ def test_committed_tables_render_from_the_committed_records():
     """tables.md is what the renderer makes of records.json (no number typed by hand)."""
     text = open(os.path.join(RESULTS, "tables.md")).read()
     assert {r["seed"] for r in committed_records()}.isdisjoint(range(10)), "the suite runs on seeds nobody tuned on"
-    # the tables render the suite's seeds (seeds beyond them serve other checks: docs/noise.md)
-    records = [r for r in committed_records() if r["seed"] in pt.SUITE_SEEDS]
+    # the tables render the first recipe's suite seeds (seeds beyond them serve other checks:
+    # docs/noise.md)
+    records = [r for r in committed_records() if r["seed"] in (10, 11, 12)]
     spreads = pt.training_spreads(records)  # every row's seed spread, over all its records (as rendered)
     # the tables it was rendered with (tables joined the suite since: they are not in this history)
     rendered = [name for name, table in pt.TABLES.items() if f"## {table.title}" in text]
