@@ -132,7 +132,7 @@ def main(argv=None) -> None:
     ap.add_argument("--results", default=None,
                     help="the suite's results folder, as paper_tables --out, whose keys name the trainings "
                          "(default: results/paper_tables in the project)")
-    ap.add_argument("--steps", type=cli_checks.int_range(1), default=1000,
+    ap.add_argument("--steps", type=cli_checks.int_range(1), default=paper_tables.SUITE_STEPS,
                     help="the suite's training steps, as paper_tables --steps (part of each training's key)")
     ap.add_argument("--threads", type=cli_checks.int_range(1), default=1, help="torch threads")
     ap.add_argument("--out", default=None,

@@ -15,7 +15,7 @@ from . import jobs as jobs_mod
 from .keys import Keys, prove
 from .records import RecordStore
 from .render import write_outputs
-from .spec import FAMILY_GROUPS, FAST_GROUP, READS_MAIN, ROWS, SUITE_SEEDS, TABLE_ORDER, TABLES, jobs_to_run
+from .spec import FAMILY_GROUPS, FAST_GROUP, READS_MAIN, ROWS, SUITE_SEEDS, SUITE_STEPS, TABLE_ORDER, TABLES, jobs_to_run
 
 ROOT = jobs_mod.ROOT
 
@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--groups", nargs="+", choices=FAMILY_GROUPS, help="run only the jobs on these families")
     ap.add_argument("--rows", nargs="+", choices=tuple(ROWS),
                     help="run only the jobs of these rows (e.g. leave out the slow raw-frame rows)")
-    ap.add_argument("--steps", type=cli_checks.int_range(1), default=1000,
+    ap.add_argument("--steps", type=cli_checks.int_range(1), default=SUITE_STEPS,
                     help="optimiser steps of every policy (the same for all rows)")
     ap.add_argument("--episodes", type=cli_checks.int_range(1), default=50, help="closed-loop evaluation episodes per task")
     ap.add_argument("--workers", type=cli_checks.int_range(1), default=os.cpu_count() or 1,

@@ -21,6 +21,7 @@ from .fingerprint import SIZES
 # (results/paper_tables_report), 29 the probes' demos (benchmarks/probe_history.py); 17 and 30 and
 # above are kept for independent checks: nothing trains or tunes on them.
 SUITE_SEEDS = (10, 11, 12)
+SUITE_STEPS = 1000  # every policy's optimiser steps in the suite's recipe (the same for all rows)
 
 
 @dataclasses.dataclass(frozen=True)
