@@ -635,6 +635,83 @@ def test_the_documentation_links_the_rendered_tables_instead_of_copying_them():
     assert "(noise.md)" in docs_text("paper_tables.md")
 
 
+def trace_lines(seed: int) -> list[dict]:
+    """The blocks of a report seed's failure-trace file: the policy, task, cue lag of its run
+    folder and the failures by mode, as ``benchmarks/failure_traces.py`` printed them."""
+    import re
+    text = open(os.path.join(REPORT, f"failure_traces_seed{seed}.md")).read()
+    out = []
+    for command, header, line in re.findall(r"\$ (.*?)\n(.*?)\n(.*?)\n```", text):
+        lag = re.search(r"-lag(\d+)-", command)
+        modes = [m.rsplit(" ", 1) for m in line.split("failures:")[1].strip().split(", ") if m]
+        out.append({"row": command.split("/")[-1].split()[0], "task": header.split(" at ")[0],
+                    "target_lag": int(lag.group(1)) if lag else None,
+                    "failures": {mode: int(n) for mode, n in modes}})
+    return out
+
+
+def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
+    """docs/paper_tables.md's section on the targets of the report seeds: each claim line it
+    quotes is tables.md's (verdict and means), and each count or probe value it states is the
+    one the committed failure traces and probe files hold."""
+    doc = docs_text("paper_tables.md")
+    section = doc.split("## The report seeds: IntentVLA-mini against its targets")[1].split("\n## ")[0]
+    claims = [line for line in open(os.path.join(REPORT, "tables.md")).read().splitlines() if line.startswith("- ")]
+    quoted = [line for line in section.splitlines() if line.startswith(("- IntentVLA-mini within", "- K = 16 within"))]
+    assert len(quoted) == 2
+    for line in quoted:  # the doc drops the noise bands (they move as other rows' seeds come in)
+        assert any(c.startswith(line[:-1] + "; noise bands") for c in claims), line
+    seeds = (20, 21, 22)
+    traces = {s: trace_lines(s) for s in seeds}
+    pads = ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "MoveBlockToOppositeGrid")
+
+    def total(row, mode=None, tasks=pads, only=seeds):
+        return sum(n for s in only for t in traces[s] if t["row"] == row and t["task"] in tasks
+                   for m, n in t["failures"].items() if mode in (None, m))
+    assert all(len([t for t in traces[s] if t["task"] in pads]) == 2 * 6 for s in seeds)  # six settings, two rows
+    assert all(open(os.path.join(REPORT, f"failure_traces_seed{s}.md")).read().count(f"seed {s}, 50 episodes")
+               == len(traces[s]) for s in seeds)  # "episodes of 50"
+    flat = " ".join(section.split())
+    off, wrong = "set down off a place", "wrong place"
+    assert f"IntentVLA-mini fails {total('intent')} of these episodes, the oracle {total('oracle')}." in flat
+    assert (f"Of IntentVLA-mini's failures {total('intent', off)} are the block set down off every place and "
+            f"{total('intent', wrong)} the wrong place; the oracle's are {total('oracle', off)} and "
+            f"{total('oracle', wrong)}.") in flat
+    grid22 = [t for t in traces[22] if t["task"] == "MoveBlockToOtherGrid" and t["target_lag"] is None
+              and t["row"] == "intent"][0]
+    assert f"{grid22['failures'][wrong]} of its failures at the wrong place" in flat
+
+    def by_seed(row, task, mode):
+        return [sum(t["failures"].get(mode, 0) for t in traces[s] if t["row"] == row and t["task"] == task)
+                for s in seeds]
+
+    def words(values, fmt="{}"):
+        values = [fmt.format(v) for v in values]
+        return f"{values[0]}, {values[1]} and {values[2]}"
+    assert (f"in {words(by_seed('intent', 'PickFlashedBlock', 'never grasped'))} episodes of 50 on seeds 20, 21 "
+            f"and 22 (the oracle {words(by_seed('oracle', 'PickFlashedBlock', 'never grasped'))})") in flat
+    assert (f"IntentVLA-mini's wrong-place failures go with it: "
+            f"{words(by_seed('intent', 'InspectLabelAndPlace', wrong))}.") in flat
+    ADDITION = "fusion's addition"
+    names = {20: "probe_history_multi_goal.json", 21: "probe_history_multi_goal_seed21.json",
+             22: "probe_history_multi_goal_seed22.json"}
+    probes = {s: {r["task"].split("/")[-1][:-3]: r for r in json.load(open(os.path.join(REPORT, n)))["results"]}
+              for s, n in names.items()}
+    flash = [probes[s]["PickFlashedBlock"] for s in seeds]
+    assert f"on U_t {words([p['window, U_t'] for p in flash], '{:.2f}')}" in flat
+    addition = {f"{p[ADDITION]:.2f}" for p in flash}
+    assert len(addition) == 1 and f"{ADDITION} {addition.pop()} on every seed" in flat
+    assert (f"no more often than chance ({words([p['chunk toward the intent'] for p in flash], '{:.2f}')} "
+            f"against {flash[0]['chance']:.2f})") in flat
+    above = [s for s, p in zip(seeds, flash) if p["current frame, g_phi tokens"]
+             > p["chance"] + 2 * math.sqrt(p["chance"] * (1 - p["chance"]) / p["n_test"])]
+    assert above == [20, 22] and "On seeds 20 and 22 the current frame alone predicts the intent above chance" in flat
+    label = [probes[s]["InspectLabelAndPlace"] for s in seeds]
+    pairs = [f"{p['chunk toward the intent']:.2f} / {p['chunk, swapped history']:.2f}" for p in label]
+    assert f"{words(pairs)} against chance {label[0]['chance']:.2f})" in flat
+    assert all(p["chunk, swapped history"] > p["chance"] + 0.1 for p in label)  # "follows the window"
+
+
 # docs/paper_tables.md sums the claim lines up in words; each phrase there stands for the
 # claim line of tables.md that starts with the key, and must have that line's verdict.
 VERDICTS = {
