@@ -646,6 +646,7 @@ def trace_lines(seed: int) -> list[dict]:
         modes = [m.rsplit(" ", 1) for m in line.split("failures:")[1].strip().split(", ") if m]
         out.append({"row": command.split("/")[-1].split()[0], "task": header.split(" at ")[0],
                     "target_lag": int(lag.group(1)) if lag else None,
+                    "success": float(re.search(r"success ([0-9.]+);", line).group(1)),
                     "failures": {mode: int(n) for mode, n in modes}})
     return out
 
@@ -661,6 +662,10 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
     assert len(quoted) == 2
     for line in quoted:  # the doc drops the noise bands (they move as other rows' seeds come in)
         assert any(c.startswith(line[:-1] + "; noise bands") for c in claims), line
+    # "the two targets that compare it with 4-of-16 and the memory banks wait for those rows"
+    waiting = [c for c in claims if c.startswith(("- IntentVLA-mini above 4-of-16 on every family:",
+                                                             "- IntentVLA-mini above both memory banks on the mean:"))]
+    assert len(waiting) == 2 and all("**not measured yet**" in c for c in waiting)
     seeds = (20, 21, 22)
     traces = {s: trace_lines(s) for s in seeds}
     pads = ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "MoveBlockToOppositeGrid")
@@ -673,13 +678,24 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
                == len(traces[s]) for s in seeds)  # "episodes of 50"
     flat = " ".join(section.split())
     off, wrong = "set down off a place", "wrong place"
-    assert f"IntentVLA-mini fails {total('intent')} of these episodes, the oracle {total('oracle')}." in flat
-    assert (f"Of IntentVLA-mini's failures {total('intent', off)} are the block set down off every place and "
-            f"{total('intent', wrong)} the wrong place; the oracle's are {total('oracle', off)} and "
+    assert f"IntentVLA-mini fails {total('intent')} of these episodes and the oracle {total('oracle')}" in flat
+    # the records' evaluation of the same episodes (50 per task; cue lag 0: the task's benchmark lag)
+    records = {(r["seed"], r["row"], r["task"].split("/")[-1][:-3], r["cue_lag"]): r["success_rate"]
+               for r in pt.RecordStore(REPORT).read()}
+    traced = [(s, t) for s in seeds for t in traces[s]]
+    recorded = [records[(s, t["row"], t["task"], t["target_lag"] or 0)] for s, t in traced]
+    failed = {row: round(sum(50 * (1 - p) for (s, t), p in zip(traced, recorded) if t["row"] == row
+                             and t["task"] in pads)) for row in ("intent", "oracle")}
+    assert f"other sampling noise: {failed['intent']} and {failed['oracle']};" in flat
+    gap = max(abs(t["success"] - p) for (s, t), p in zip(traced, recorded))
+    assert f"a trace's success differs from its record's by up to {gap:.2f})" in flat
+    assert (f"Of IntentVLA-mini's failures {total('intent', off)} have a release off every place and "
+            f"{total('intent', wrong)} end at the wrong place; the oracle's {total('oracle', off)} and "
             f"{total('oracle', wrong)}.") in flat
-    grid22 = [t for t in traces[22] if t["task"] == "MoveBlockToOtherGrid" and t["target_lag"] is None
-              and t["row"] == "intent"][0]
-    assert f"{grid22['failures'][wrong]} of its failures at the wrong place" in flat
+    crossing22 = {t["task"]: t["failures"][wrong] for t in traces[22] if t["target_lag"] is None
+                  and t["row"] == "intent" and t["task"] in ("MoveBlockToOtherGrid", "MoveBlockToOppositeGrid")}
+    assert (f"{crossing22['MoveBlockToOtherGrid']} of its failures on MoveBlockToOtherGrid and "
+            f"{crossing22['MoveBlockToOppositeGrid']} on MoveBlockToOppositeGrid are at the wrong place") in flat
 
     def by_seed(row, task, mode):
         return [sum(t["failures"].get(mode, 0) for t in traces[s] if t["row"] == row and t["task"] == task)
@@ -701,8 +717,9 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
     assert f"on U_t {words([p['window, U_t'] for p in flash], '{:.2f}')}" in flat
     addition = {f"{p[ADDITION]:.2f}" for p in flash}
     assert len(addition) == 1 and f"{ADDITION} {addition.pop()} on every seed" in flat
-    assert (f"no more often than chance ({words([p['chunk toward the intent'] for p in flash], '{:.2f}')} "
+    assert (f"stay near chance here too (toward the intent {words([p['chunk toward the intent'] for p in flash], '{:.2f}')} "
             f"against {flash[0]['chance']:.2f})") in flat
+    assert all(abs(p[k] - p["chance"]) < 0.1 for p in flash for k in ("chunk toward the intent", "chunk, swapped history"))
     above = [s for s, p in zip(seeds, flash) if p["current frame, g_phi tokens"]
              > p["chance"] + 2 * math.sqrt(p["chance"] * (1 - p["chance"]) / p["n_test"])]
     assert above == [20, 22] and "On seeds 20 and 22 the current frame alone predicts the intent above chance" in flat

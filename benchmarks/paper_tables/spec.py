@@ -21,7 +21,9 @@ from .fingerprint import SIZES
 # (results/paper_tables_report), 29 the probes' demos (benchmarks/probe_history.py); 17 and 30 and
 # above are kept for independent checks: nothing trains or tunes on them.
 SUITE_SEEDS = (10, 11, 12)
-SUITE_STEPS = 1000  # every policy's optimiser steps in the suite's recipe (the same for all rows)
+# Every policy's optimiser steps by default (the same for all rows): the first recipe's; the report
+# seeds' re-run passes --steps 2000 (results/paper_tables_report/run_stages.sh).
+SUITE_STEPS = 1000
 
 
 @dataclasses.dataclass(frozen=True)
