@@ -662,10 +662,12 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
     assert len(quoted) == 2
     for line in quoted:  # the doc drops the noise bands (they move as other rows' seeds come in)
         assert any(c.startswith(line[:-1] + "; noise bands") for c in claims), line
-    # "the two targets that compare it with 4-of-16 and the memory banks wait for those rows"
-    waiting = [c for c in claims if c.startswith(("- IntentVLA-mini above 4-of-16 on every family:",
-                                                             "- IntentVLA-mini above both memory banks on the mean:"))]
-    assert len(waiting) == 2 and all("**not measured yet**" in c for c in waiting)
+    # "the two targets that compare it with 4-of-16 and the memory banks wait for those rows to finish"
+    main_cells = {(s, t) for s in (20, 21, 22) for g in pt.TABLES["main"].groups for t in pt.group_tasks(g)}
+    ran = {row: {(r["seed"], r["task"]) for r in pt.RecordStore(REPORT).read() if r["row"] == row and r["cue_lag"] == 0}
+           for row in ("intent", "oracle", "raw_uniform", "memory", "memory_gphi")}
+    assert ran["intent"] == ran["oracle"] == main_cells
+    assert any(not main_cells <= ran[row] for row in ("raw_uniform", "memory", "memory_gphi"))
     seeds = (20, 21, 22)
     traces = {s: trace_lines(s) for s in seeds}
     pads = ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "MoveBlockToOppositeGrid")
