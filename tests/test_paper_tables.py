@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import time
 import types
@@ -638,7 +639,6 @@ def test_the_documentation_links_the_rendered_tables_instead_of_copying_them():
 def trace_lines(seed: int) -> list[dict]:
     """The blocks of a report seed's failure-trace file: the policy, task, cue lag of its run
     folder and the failures by mode, as ``benchmarks/failure_traces.py`` printed them."""
-    import re
     text = open(os.path.join(REPORT, f"failure_traces_seed{seed}.md")).read()
     out = []
     for command, header, line in re.findall(r"\$ (.*?)\n(.*?)\n(.*?)\n```", text):
@@ -663,17 +663,18 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
     for line in quoted:  # the doc drops the noise bands (they move as other rows' seeds come in)
         assert any(c.startswith(line[:-1] + "; noise bands") for c in claims), line
     # "the two targets that compare it with 4-of-16 and the memory banks wait for those rows to finish"
-    main_cells = {(s, t) for s in (20, 21, 22) for g in pt.TABLES["main"].groups for t in pt.group_tasks(g)}
-    ran = {row: {(r["seed"], r["task"]) for r in pt.RecordStore(REPORT).read() if r["row"] == row and r["cue_lag"] == 0}
+    seeds = (20, 21, 22)
+    report = pt.RecordStore(REPORT).read()
+    main_cells = {(s, t) for s in seeds for g in pt.TABLES["main"].groups for t in pt.group_tasks(g)}
+    ran = {row: {(r["seed"], r["task"]) for r in report if r["row"] == row and r["cue_lag"] == 0}
            for row in ("intent", "oracle", "raw_uniform", "memory", "memory_gphi")}
     assert ran["intent"] == ran["oracle"] == main_cells
     assert any(not main_cells <= ran[row] for row in ("raw_uniform", "memory", "memory_gphi"))
-    seeds = (20, 21, 22)
     traces = {s: trace_lines(s) for s in seeds}
     pads = ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "MoveBlockToOppositeGrid")
 
-    def total(row, mode=None, tasks=pads, only=seeds):
-        return sum(n for s in only for t in traces[s] if t["row"] == row and t["task"] in tasks
+    def total(row, mode=None):  # failures over the pad and grid settings of every seed
+        return sum(n for s in seeds for t in traces[s] if t["row"] == row and t["task"] in pads
                    for m, n in t["failures"].items() if mode in (None, m))
     assert all(len([t for t in traces[s] if t["task"] in pads]) == 2 * 6 for s in seeds)  # six settings, two rows
     assert all(open(os.path.join(REPORT, f"failure_traces_seed{s}.md")).read().count(f"seed {s}, 50 episodes")
@@ -683,7 +684,7 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
     assert f"IntentVLA-mini fails {total('intent')} of these episodes and the oracle {total('oracle')}" in flat
     # the records' evaluation of the same episodes (50 per task; cue lag 0: the task's benchmark lag)
     records = {(r["seed"], r["row"], r["task"].split("/")[-1][:-3], r["cue_lag"]): r["success_rate"]
-               for r in pt.RecordStore(REPORT).read()}
+               for r in report}
     traced = [(s, t) for s in seeds for t in traces[s]]
     recorded = [records[(s, t["row"], t["task"], t["target_lag"] or 0)] for s, t in traced]
     failed = {row: round(sum(50 * (1 - p) for (s, t), p in zip(traced, recorded) if t["row"] == row
@@ -710,15 +711,15 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
             f"and 22 (the oracle {words(by_seed('oracle', 'PickFlashedBlock', 'never grasped'))})") in flat
     assert (f"IntentVLA-mini's wrong-place failures go with it: "
             f"{words(by_seed('intent', 'InspectLabelAndPlace', wrong))}.") in flat
-    ADDITION = "fusion's addition"
+    addition_key = "fusion's addition"
     names = {20: "probe_history_multi_goal.json", 21: "probe_history_multi_goal_seed21.json",
              22: "probe_history_multi_goal_seed22.json"}
     probes = {s: {r["task"].split("/")[-1][:-3]: r for r in json.load(open(os.path.join(REPORT, n)))["results"]}
               for s, n in names.items()}
     flash = [probes[s]["PickFlashedBlock"] for s in seeds]
     assert f"on U_t {words([p['window, U_t'] for p in flash], '{:.2f}')}" in flat
-    addition = {f"{p[ADDITION]:.2f}" for p in flash}
-    assert len(addition) == 1 and f"{ADDITION} {addition.pop()} on every seed" in flat
+    addition = {f"{p[addition_key]:.2f}" for p in flash}
+    assert len(addition) == 1 and f"{addition_key} {addition.pop()} on every seed" in flat
     assert (f"stay near chance here too (toward the intent {words([p['chunk toward the intent'] for p in flash], '{:.2f}')} "
             f"against {flash[0]['chance']:.2f})") in flat
     assert all(abs(p[k] - p["chance"]) < 0.1 for p in flash for k in ("chunk toward the intent", "chunk, swapped history"))
