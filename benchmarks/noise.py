@@ -52,9 +52,8 @@ CELLS = (spec.Job("intent", "back_and_forth", 0, spec.TRAIN_REPLAN, 10),
 THREADS = (1, 2)  # torch threads of the trainings (1: the suite's own, the committed records')
 EPISODE_SETS = 4  # disjoint sets of evaluation episodes per task
 SET_EPISODES = 50  # episodes per set: the suite's default, so that set 0 is its evaluation
-# The suite these measurements were made beside: its first recipe (seeds 10-12, 1,000 steps).
-# They stay on those seeds and that folder, whatever seeds the suite's default moves to.
-NOISE_SEEDS = (10, 11, 12)
+# The measurements were made beside the suite's first recipe (spec.FIRST_RECIPE_SEEDS, 1,000
+# steps) and stay on its seeds and folder.
 STEPS = 1000  # the suite's training steps under that recipe
 MEASUREMENTS = os.path.join(ROOT, "results", "noise", "measurements.json")
 SUITE_OUT = os.path.join(ROOT, "results", "paper_tables")
@@ -142,7 +141,7 @@ def all_suite_records() -> list[dict]:
 def suite_records() -> list[dict]:
     """The records of the suite's seeds: what the spread, the bands and the sizes are measured on
     (the tables render the same seeds)."""
-    return [r for r in all_suite_records() if r["seed"] in NOISE_SEEDS]
+    return [r for r in all_suite_records() if r["seed"] in spec.FIRST_RECIPE_SEEDS]
 
 
 def cell_rows(measurements: list[dict], records: list[dict], spreads: dict) -> list[dict]:
@@ -480,7 +479,7 @@ def render_resized(records: list[dict], spreads: dict) -> list[str]:
         recs, _ = stats.table_records([r for r in records if r["seed"] in seeds], table)
         return (stats.family_claim_of(recs, table, RESIZED_TABLE, spreads) if recs else None,
                 sorted({r["seed"] for r in recs}))
-    before, seeds_before = claim_at(NOISE_SEEDS)
+    before, seeds_before = claim_at(spec.FIRST_RECIPE_SEEDS)
     after, seeds_after = claim_at(RESIZED_SEEDS)
     if before is None or seeds_after != sorted(RESIZED_SEEDS):
         return out + [f"Not measured yet: the records hold {RESIZED_TABLE} on seeds "

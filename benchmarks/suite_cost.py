@@ -33,9 +33,6 @@ from benchmarks.paper_tables import spec  # noqa: E402
 from benchmarks.paper_tables.jobs import training_job, units_of  # noqa: E402
 
 RESULTS = os.path.join(ROOT, "results", "paper_tables")
-# The seeds whose jobs ran alone, before stages were shared (the suite's first recipe): the
-# times priced here are theirs, whatever seeds the suite's default moves to.
-TIMED_SEEDS = (10, 11, 12)
 READERS = {"intent", "oracle"}  # variants whose policy builds g_phi (and the g_phi bank below)
 
 
@@ -67,7 +64,7 @@ def job_parts(seconds: dict, records: list[dict]) -> dict:
 def main(argv=None) -> None:
     ap = cli_checks.ArgumentParser(description="The suite's cost in minutes of jobs, before and after sharing "
                                                "its stages, from the committed job times.")
-    ap.add_argument("--seeds", type=cli_checks.int_range(0), nargs="+", default=list(TIMED_SEEDS))
+    ap.add_argument("--seeds", type=cli_checks.int_range(0), nargs="+", default=list(spec.FIRST_RECIPE_SEEDS))
     ap.add_argument("--tables", nargs="+", default=list(spec.TABLES), choices=tuple(spec.TABLES))
     ap.add_argument("--workers", type=cli_checks.int_range(1), default=2, help="workers of the wall-clock schedule")
     args = ap.parse_args(argv)
@@ -81,7 +78,7 @@ def main(argv=None) -> None:
     rest = {j: parts[j][0] - parts[j][1] - parts[j][2] for j in parts}
     # the split into stages from the suite's own seeds' jobs (extra seeds run for other checks
     # may have run beside other work, and a median should not move with them)
-    pool = [j for j in parts if j.seed in TIMED_SEEDS]
+    pool = [j for j in parts if j.seed in spec.FIRST_RECIPE_SEEDS]  # the jobs that ran alone
     q_only = statistics.median(rest[j] for j in pool if not reads_g_phi(j.row))
     both = statistics.median(rest[j] for j in pool if reads_g_phi(j.row))
     g_phi, q_psi = max(0.0, both - q_only), 0.8 * q_only  # q_psi: most of the rest of a row without g_phi

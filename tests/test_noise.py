@@ -76,8 +76,8 @@ def test_the_resized_table_counts_the_claims_and_relations_that_resolve():
     clear = "\n".join(noise.render_resized(components_records(noise.RESIZED_SEEDS, lambda seed: 0.3), spreads))
     assert "Moved from within noise to resolved: 0 of 0 claim within noise, 0 of 0 relations within noise" in clear
     # the means move with the seeds: seeds 13 and 14 close the gap, and the claim stays open
-    closing = components_records(noise.RESIZED_SEEDS, lambda seed: 0.07 if seed in noise.NOISE_SEEDS else -0.1)
+    closing = components_records(noise.RESIZED_SEEDS, lambda seed: 0.07 if seed in spec.FIRST_RECIPE_SEEDS else -0.1)
     assert "0 of 1 claim within noise" in "\n".join(noise.render_resized(closing, spreads))
     # the extra seeds not run yet
-    partial = components_records(noise.NOISE_SEEDS, lambda seed: 0.07)
+    partial = components_records(spec.FIRST_RECIPE_SEEDS, lambda seed: 0.07)
     assert "Not measured yet" in "\n".join(noise.render_resized(partial, spreads))

@@ -583,7 +583,7 @@ def test_committed_tables_render_from_the_committed_records():
     assert {r["seed"] for r in committed_records()}.isdisjoint(range(10)), "the suite runs on seeds nobody tuned on"
     # the tables render the first recipe's suite seeds (seeds beyond them serve other checks:
     # docs/noise.md)
-    records = [r for r in committed_records() if r["seed"] in (10, 11, 12)]
+    records = [r for r in committed_records() if r["seed"] in pt.FIRST_RECIPE_SEEDS]
     spreads = pt.training_spreads(records)  # every row's seed spread, over all its records (as rendered)
     # the tables it was rendered with (tables joined the suite since: they are not in this history)
     rendered = [name for name, table in pt.TABLES.items() if f"## {table.title}" in text]

@@ -33,7 +33,7 @@ exists so that CI runs every table's code path.
 What does not live here: training (train_toy.py), the metrics and closed-loop evaluation
 (evaluation.py), the variants (intentvla_mini.py).
 """
-from .spec import (FAMILY_GROUPS, FAST_GROUP, FAST_SIZES, ROWS, SUITE_SEEDS, SUITE_STEPS, TABLE_ORDER, TABLES, Job, Row,  # noqa: F401
+from .spec import (FAMILY_GROUPS, FAST_GROUP, FAST_SIZES, ROWS, FIRST_RECIPE_SEEDS, SUITE_SEEDS, SUITE_STEPS, TABLE_ORDER, TABLES, Job, Row,  # noqa: F401
                    Table, group_tasks, job_config, jobs_of, jobs_to_run, reach, short)
 from .stats import (NOISE, TIE_BAND, cell, check_relations, claim_side, complete_seeds, family_claim,  # noqa: F401
                     lag_sweep_claims, main_claims, mean_of, mean_sd, noise, per_seed, pooled_side, select,

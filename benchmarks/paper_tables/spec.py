@@ -21,6 +21,10 @@ from .fingerprint import SIZES
 # (results/paper_tables_report), 29 the probes' demos (benchmarks/probe_history.py); 17 and 30 and
 # above are kept for independent checks: nothing trains or tunes on them.
 SUITE_SEEDS = (10, 11, 12)
+# The suite seeds of the first recipe (results/paper_tables): what its records, its job times
+# (benchmarks/suite_cost.py) and the noise measurements (benchmarks/noise.py) were made on,
+# whatever seeds the suite's default moves to.
+FIRST_RECIPE_SEEDS = (10, 11, 12)
 # Every policy's optimiser steps by default (the same for all rows): the first recipe's; the report
 # seeds' re-run passes --steps 2000 (results/paper_tables_report/run_stages.sh).
 SUITE_STEPS = 1000
