@@ -738,7 +738,7 @@ VERDICTS = {
     "reproduces": ["frame-only and last-4 within noise", "4-of-16 above last-4 on the lagged tasks",
                    "oracle at or above every other row", "every history row and the oracle above frame-only",
                    "+ last 4 raw frames (reach 4)"],
-    "within noise, not resolved": ["IntentVLA-mini above 4-of-16", "frame-only < MemoryVLA-style bank < IntentVLA-mini",
+    "within noise, not resolved": ["IntentVLA-mini above 4-of-16 on the transient-cue tasks", "frame-only < MemoryVLA-style bank < IntentVLA-mini",
                                    "frame-only ~ current-frame-only < fusion only < full",
                                    "vggt_mini above the cnn encoder", "+ 4 raw frames of the last 16 (reach 16)",
                                    "IntentVLA-mini (K = 16) (reach 16)", "IntentVLA-mini, K = 24 (reach 24)"],
