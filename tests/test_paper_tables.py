@@ -138,6 +138,12 @@ def test_the_targets_weigh_intentvla_mini_against_its_ceiling_and_the_baselines(
     lag_line = lines["- K = 16 within 0.10 of the oracle on MoveBlockToOtherGrid at L = 8 and L = 12"]
     assert "**does NOT reproduce**" in lag_line and "L = 8: 0.86 vs 0.90, L = 12: 0.60 vs 0.90" in lag_line
     assert "| IntentVLA-mini (K = 16) | 0.86 ± 0.00 | 0.60 ± 0.00 |" in section
+    # a main-table row run on seed 20 alone leaves the main table one complete seed; the
+    # target lines still read every seed, since they pair their cells themselves
+    frame20 = [record("frame", task, 20, 0.1, group=toy_env.TASKS[task].family) for task in toy_env.TASKS]
+    assert [r["seed"] for r in pt.table_records(records + frame20, pt.TABLES["main"])[0]] == [20] * (6 * 8)
+    assert pt.table_section("targets", pt.TABLES["targets"], records + frame20 + lagged,
+                            pt.training_spreads(records + lagged))[:len(section)] == section
     assert all("not measured yet" in line for line in pt.table_section("targets", pt.TABLES["targets"], [], {})
                if line.startswith("- "))
     # partly run: each relation pairs its rows on the (seed, task) cells both ran

@@ -13,7 +13,7 @@ from run_utils import atomic_write
 
 from .spec import FAMILY_GROUPS, ROWS, TABLES, Table, group_tasks, short
 from .stats import (cell, family_claim, lag_sweep_claims, main_claims, per_seed, select, seeds_note, target_claim_list,
-                    training_spreads, table_records, pooled, SPREAD_MIN_CELLS)
+                    training_spreads, jobs_records, table_records, pooled, SPREAD_MIN_CELLS)
 
 def render_grid(records, table: Table, metric: str = "success_rate", by_task: bool = False) -> list[str]:
     """A markdown table: one line per row; a column per group (the average of its tasks) or,
@@ -85,7 +85,9 @@ def table_section(name: str, table: Table, records, spreads: dict, main: Table |
         return out + render_replan(recs, table)
     if name == "targets":
         main = main or TABLES["main"]
-        return out + render_targets(recs, table, table_records(records, main)[0], main, spreads)
+        # every finished main-table job, not only its complete seeds: the target lines pair
+        # their rows' cells themselves (stats.paired_sides)
+        return out + render_targets(recs, table, jobs_records(records, main), main, spreads)
     out += [f"Success ({seeds_note(recs)}):", ""] + render_grid(recs, table)
     if name == "main":
         return out + ["", "Per task:", ""] + render_grid(recs, table, by_task=True) + [""] + \

@@ -58,13 +58,19 @@ def complete_seeds(records, table: Table) -> list[int]:
     return [s for s in sorted({r["seed"] for r in records}) if all((*k, s) in have for k in need)]
 
 
-def table_records(records, table: Table) -> tuple[list[dict], list[str]]:
-    """The records a table shows: its jobs' (rows, groups, cue lags, replan intervals) on its
-    complete seeds. Where some rows have no finished job at all (e.g. left out with --rows),
-    the others on the seeds complete over them, with a line naming the missing rows; where no
-    seed is complete even so, every finished job of the table, with a line saying so."""
-    recs = [r for r in records if r["row"] in table.rows and r["group"] in table.groups
+def jobs_records(records, table: Table) -> list[dict]:
+    """The records of a table's jobs (its rows, groups, cue lags and replan intervals), on
+    every seed that ran any of them."""
+    return [r for r in records if r["row"] in table.rows and r["group"] in table.groups
             and r["cue_lag"] in table.cue_lags and r["replan"] in table.replans]
+
+
+def table_records(records, table: Table) -> tuple[list[dict], list[str]]:
+    """The records a table shows: its jobs' (``jobs_records``) on its complete seeds. Where
+    some rows have no finished job at all (e.g. left out with --rows), the others on the seeds
+    complete over them, with a line naming the missing rows; where no seed is complete even
+    so, every finished job of the table, with a line saying so."""
+    recs = jobs_records(records, table)
     seeds = complete_seeds(recs, table)
     if seeds:
         return [r for r in recs if r["seed"] in seeds], []
