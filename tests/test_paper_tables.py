@@ -664,18 +664,18 @@ def test_what_the_docs_say_of_the_report_seeds_targets_is_the_records():
     doc = docs_text("paper_tables.md")
     section = doc.split("## The report seeds: IntentVLA-mini against its targets")[1].split("\n## ")[0]
     claims = [line for line in open(os.path.join(REPORT, "tables.md")).read().splitlines() if line.startswith("- ")]
-    quoted = [line for line in section.splitlines() if line.startswith(("- IntentVLA-mini within", "- K = 16 within"))]
-    assert len(quoted) == 2
+    quoted = [line for line in section.splitlines()
+              if line.startswith(("- IntentVLA-mini within", "- IntentVLA-mini above", "- K = 16 within"))]
+    assert len(quoted) == 4
     for line in quoted:  # the doc drops the noise bands (they move as other rows' seeds come in)
         assert any(c.startswith(line[:-1] + "; noise bands") for c in claims), line
-    # "the two targets that compare it with 4-of-16 and the memory banks wait for those rows to finish"
+    # "The rows the targets read are complete on seeds 20, 21 and 22"
     seeds = (20, 21, 22)
     report = pt.RecordStore(REPORT).read()
     main_cells = {(s, t) for s in seeds for g in pt.TABLES["main"].groups for t in pt.group_tasks(g)}
     ran = {row: {(r["seed"], r["task"]) for r in report if r["row"] == row and r["cue_lag"] == 0}
            for row in ("intent", "oracle", "raw_uniform", "memory", "memory_gphi")}
-    assert ran["intent"] == ran["oracle"] == main_cells
-    assert any(not main_cells <= ran[row] for row in ("raw_uniform", "memory", "memory_gphi"))
+    assert all(ran[row] == main_cells for row in ran)
     traces = {s: trace_lines(s) for s in seeds}
     pads = ("MoveBlockOutAndBack", "CookAndReturn", "MoveBlockToOtherGrid", "MoveBlockToOppositeGrid")
 
