@@ -143,7 +143,7 @@ def test_the_targets_weigh_intentvla_mini_against_its_ceiling_and_the_baselines(
     frame20 = [record("frame", task, 20, 0.1, group=toy_env.TASKS[task].family) for task in toy_env.TASKS]
     assert [r["seed"] for r in pt.table_records(records + frame20, pt.TABLES["main"])[0]] == [20] * (6 * 8)
     assert pt.table_section("targets", pt.TABLES["targets"], records + frame20 + lagged,
-                            pt.training_spreads(records + lagged))[:len(section)] == section
+                            pt.training_spreads(records + lagged)) == section
     assert all("not measured yet" in line for line in pt.table_section("targets", pt.TABLES["targets"], [], {})
                if line.startswith("- "))
     # partly run: each relation pairs its rows on the (seed, task) cells both ran
